@@ -1,0 +1,82 @@
+"""The one small interface every hypervisor backend implements.
+
+Data flows one way: a backend is polled for CPU samples and told caps; it never
+sees the filters. Units: usage and caps are percent of ONE physical CPU
+(100 = one pCPU), as Xen caps and xentop's CPU(%) are.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Protocol
+
+
+@dataclass(frozen=True, order=True)
+class DomainRef:
+    """Identity of one running domain instance: a reboot keeps the name, not the domid."""
+
+    name: str
+    domid: int
+
+
+@dataclass(frozen=True)
+class DomainInfo:
+    ref: DomainRef
+    max_vcpus: int  # the cap may not exceed 100 * max_vcpus
+
+
+@dataclass(frozen=True)
+class Frame:
+    """One sampling period's CPU usage of every domain that has a valid sample."""
+
+    time_s: float  # backend clock (monotonic seconds) at the end of the period
+    usage_pct: tuple[tuple[DomainRef, float], ...]
+    # Optional per-domain mean response time (the fake backend's model), seconds.
+    response_time_s: tuple[tuple[DomainRef, float], ...] = ()
+
+
+@dataclass(frozen=True)
+class Poll:
+    """What a backend learned since the previous poll."""
+
+    domains: tuple[DomainInfo, ...]  # every domain known to exist now (Domain-0 included)
+    frames: tuple[Frame, ...] = ()  # valid frames since the previous poll, oldest first
+
+
+@dataclass(frozen=True)
+class BackendError(Exception):
+    """A hypervisor tool failed. `operation` and `kind` label the error metric."""
+
+    operation: str  # e.g. "list", "sample", "set_cap", "read_caps"
+    kind: str  # e.g. "exit_status", "timeout", "parse", "not_found", "spawn"
+    message: str
+    command: tuple[str, ...] = ()
+    exit_code: int | None = None
+    stderr: str = field(default="", repr=False)
+
+    def __str__(self) -> str:
+        where = f" ({' '.join(self.command)})" if self.command else ""
+        code = f" exit {self.exit_code}" if self.exit_code is not None else ""
+        err = f": {self.stderr.strip()[:300]}" if self.stderr.strip() else ""
+        return f"{self.operation}/{self.kind}{where}{code}: {self.message}{err}"
+
+
+class Backend(Protocol):
+    """A hypervisor (or cgroup tree, or simulation) seen as domains with CPU caps."""
+
+    name: str
+
+    def start(self) -> None:
+        """Start sampling (spawn long-running children, read the first state)."""
+
+    def poll(self) -> Poll:
+        """Return what arrived since the previous poll; never blocks for long."""
+
+    def read_caps(self) -> dict[DomainRef, int]:
+        """Current cap of every domain, percent of one pCPU (0 = uncapped)."""
+
+    def set_cap(self, domain: DomainRef, cap_pct: int) -> None:
+        """Write one cap. Raises BackendError; the caller has validated cap_pct."""
+
+    def close(self) -> None:
+        """Stop children and release resources; safe to call twice."""
