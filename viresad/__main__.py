@@ -1,0 +1,5 @@
+import sys
+
+from viresad.cli import main
+
+sys.exit(main())

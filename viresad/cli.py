@@ -1,0 +1,193 @@
+"""Command line: `viresad --config FILE [--check]` runs the daemon; subcommands sit beside it."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Sequence
+from dataclasses import replace
+
+from viresad import __version__
+from viresad.bank import GroupSpec
+from viresad.config import GROUP_DEFAULT_THETA, Config, ConfigError, load
+from viresad.params import FILTERS, FilterParams
+from viresad.replay import ORACLE, format_table, replay, summarize, write_runs_csv
+from viresad.trace import TraceError, read_trace
+
+EXIT_USAGE = 2
+
+
+class UsageError(Exception):
+    pass
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="viresad",
+        allow_abbrev=False,
+        description="Robust dynamic CPU provisioning for virtualized hosts. "
+        "Without a subcommand, runs the daemon.",
+    )
+    parser.add_argument("--version", action="version", version=f"viresad {__version__}")
+    parser.add_argument("--config", metavar="FILE", help="host configuration (YAML)")
+    parser.add_argument("--check", action="store_true", help="only validate --config and exit")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+
+    rp = sub.add_parser(
+        "replay", allow_abbrev=False, help="replay a usage trace through the controllers (offline)"
+    )
+    rp.add_argument("trace", metavar="TRACE", help="CSV or .csv.gz with time,domain,usage")
+    rp.add_argument(
+        "--config",
+        dest="replay_config",
+        metavar="FILE",
+        help="take controller:, domains: and groups: from this daemon config",
+    )
+    rp.add_argument("--filter", choices=FILTERS, help="filter for every domain")
+    for flag, kind, what in (
+        ("--theta", float, "H-infinity bound theta"),
+        ("--sigma", float, "MCC-KF kernel size, %%"),
+        ("--c", float, "utilisation/allocation ratio c (allocation = prediction / c)"),
+        ("--window", int, "process-noise window T, intervals"),
+        ("--p0", float, "initial error covariance, %%^2"),
+        ("--w0", float, "initial process noise, %%^2"),
+        ("--v", float, "measurement noise, %%^2"),
+        ("--a-min", float, "minimum allocation, %% of one pCPU"),
+        ("--a-max", float, "maximum allocation, %% of one pCPU"),
+        ("--x0", float, "initial estimate (default a_max)"),
+    ):
+        rp.add_argument(flag, type=kind, help=what)
+    rp.add_argument(
+        "--clamp-state",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="clamp the posterior estimate to [0, a_max] (default on)",
+    )
+    rp.add_argument(
+        "--floor-at-usage",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="never allocate below the usage just measured (default off)",
+    )
+    rp.add_argument(
+        "--group",
+        action="append",
+        default=[],
+        metavar="NAME=DOM1,DOM2",
+        help="control these domains jointly as one MIMO group (repeatable)",
+    )
+    rp.add_argument(
+        "--compare",
+        metavar="F1,F2,...",
+        help=f"run several of {','.join((*FILTERS, ORACLE))} side by side",
+    )
+    rp.add_argument("--out", metavar="OUT.csv", help="write every interval's prediction/allocation")
+    rp.add_argument("--format", choices=("text", "json"), default="text")
+    return parser
+
+
+_FLAG_PARAMS = ("theta", "sigma", "c", "window", "p0", "w0", "v", "a_min", "a_max", "x0",
+                "clamp_state", "floor_at_usage")  # fmt: skip
+
+
+def _replay_plan(args: argparse.Namespace, config: Config) -> tuple[list[str], Config]:
+    overrides = {k: getattr(args, k) for k in _FLAG_PARAMS if getattr(args, k) is not None}
+    if args.filter:
+        overrides["filter"] = args.filter
+    filters = [args.filter or config.controller.filter]
+    if args.compare:
+        filters = [f.strip() for f in args.compare.split(",") if f.strip()]
+        unknown = [f for f in filters if f not in (*FILTERS, ORACLE)]
+        if unknown or not filters:
+            raise UsageError(
+                f"--compare: unknown filter(s) {', '.join(unknown) or '(none)'}; "
+                f"choose from {', '.join((*FILTERS, ORACLE))}"
+            )
+    controller = config.controller.with_overrides(overrides)
+    domains = {d: p.with_overrides(overrides) for d, p in config.domains.items()}
+    groups = [replace(g, params=g.params.with_overrides(overrides)) for g in config.groups]
+    taken = {d for g in groups for d in g.domains}
+    for spec in args.group:
+        name, sep, members = spec.partition("=")
+        doms = tuple(d.strip() for d in members.split(",") if d.strip())
+        if not sep or not name or len(doms) < 2:
+            raise UsageError(f"--group {spec!r}: expected NAME=DOM1,DOM2[,...] with 2+ domains")
+        if taken & set(doms):
+            raise UsageError(
+                f"--group {spec!r}: {', '.join(sorted(taken & set(doms)))} already in a group"
+            )
+        taken |= set(doms)
+        base = (
+            controller if "theta" in overrides else replace(controller, theta=GROUP_DEFAULT_THETA)
+        )
+        groups.append(GroupSpec(name, doms, base))
+    for f in filters:
+        checks: list[tuple[str, FilterParams]] = [("controller", controller)]
+        checks += [(f"domain {d}", p) for d, p in domains.items()]
+        checks += [(f"group {g.name}", g.params) for g in groups]
+        for what, params in checks:
+            candidate = params if f == ORACLE else replace(params, filter=f)
+            for name, message in candidate.problems():
+                flag = f"--{name.replace('_', '-')}" if name in overrides else name
+                raise UsageError(f"{what}: {flag} {message}")
+    plan = replace(config, controller=controller, domains=domains, groups=tuple(groups))
+    return filters, plan
+
+
+def _run_replay(args: argparse.Namespace) -> int:
+    config = load(args.replay_config) if args.replay_config else Config()
+    filters, plan = _replay_plan(args, config)
+    trace = read_trace(args.trace)
+    grouped = {d for g in plan.groups for d in g.domains}
+    absent = sorted(grouped - set(trace.domains()))
+    if absent:
+        raise UsageError(f"group domain(s) {', '.join(absent)} do not occur in {trace.path}")
+    runs = [replay(trace, f, plan.params_for, plan.groups) for f in filters]
+    summaries = [summarize(trace, r) for r in runs]
+    if args.out:
+        write_runs_csv(args.out, trace, runs)
+    if args.format == "json":
+        print(
+            json.dumps(
+                {
+                    "trace": trace.path,
+                    "domains": len(trace.domains()),
+                    "filters": [s.as_dict() for s in summaries],
+                },
+                indent=2,
+            )
+        )
+    else:
+        print(format_table(trace.path, summaries))
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    try:
+        if args.command == "replay":
+            return _run_replay(args)
+        if not args.config:
+            _parser().error("--config FILE is required to run the daemon (see config/demo.yaml)")
+        config = load(args.config)
+        if args.check:
+            print(f"{args.config}: configuration is valid")
+            return 0
+        from viresad.daemon import run_daemon
+
+        return run_daemon(config, config_path=args.config)
+    except ConfigError as exc:
+        for problem in exc.problems:
+            print(f"viresad: error: {problem}", file=sys.stderr)
+        return EXIT_USAGE
+    except (TraceError, UsageError) as exc:
+        print(f"viresad: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except OSError as exc:
+        print(f"viresad: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+
+
+if __name__ == "__main__":
+    sys.exit(main())
