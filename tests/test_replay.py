@@ -37,7 +37,7 @@ def test_summary_definitions():
     run = replay(trace, "last", lambda _: FilterParams())
     s = summarize(trace, run)
     # allocation in force for a domain's first interval is a(1) = a_max
-    first = [i for i, d in enumerate(trace.domain) if d == "web"][0]
+    first = next(i for i, d in enumerate(trace.domain) if d == "web")
     assert run.in_force[first] == 100.0
     assert s.intervals == len(trace)
     assert s.slack == pytest.approx(1 - trace.usage_pct.sum() / run.in_force.sum())

@@ -60,7 +60,9 @@ def read_trace(path: str | Path) -> Trace:
             try:
                 header = next(reader)
             except StopIteration:
-                raise TraceError(f"{where}: empty file (expected header time,domain,usage)")
+                raise TraceError(
+                    f"{where}: empty file (expected header time,domain,usage)"
+                ) from None
             header = [h.strip() for h in header]
             missing = [c for c in REQUIRED if c not in header]
             if missing:
