@@ -126,19 +126,32 @@ class SisoBank:
 
     def step(self, slots: np.ndarray, y: np.ndarray) -> StepResult:
         """Consume one interval's mean usage `y` for each slot in `slots` (distinct)."""
-        s = np.asarray(slots, dtype=np.int64)
+        slots = np.asarray(slots, dtype=np.int64)
         y = np.asarray(y, dtype=float)
+        m = len(slots)
+        # The usual case, every domain in slot order, works on views instead of copies.
+        contiguous = (
+            m > 0
+            and slots[0] == 0
+            and slots[-1] == m - 1
+            and (m == 1 or bool(np.all(np.diff(slots) == 1)))
+        )
+        s: slice | np.ndarray = slice(0, m) if contiguous else slots
         p = {name: arr[s] for name, arr in self.par.items()}
-        in_force = self.alloc[s]
+        in_force = self.alloc[s].copy()
 
-        # 1. noise: shift in z where a previous measurement exists.
+        # 1. noise. A domain without a previous measurement shifts in z = 0 (its history is
+        # all zeros after reset, and W = W0 until it has T differences, so this is inert).
         has_prev = self.has_prev[s]
         hist = self.z_hist[s]
-        z = y - self.y_prev[s]
-        hist[has_prev, 1:] = hist[has_prev, :-1]
-        hist[has_prev, 0] = z[has_prev]
-        count = np.minimum(self.z_count[s] + has_prev, self._tmax)
+        z = np.where(has_prev, y - self.y_prev[s], 0.0)
+        hist[:, 1:] = hist[:, :-1]
+        hist[:, 0] = z
         window = self.window[s]
+        short = np.flatnonzero(window < self._tmax)
+        if len(short):  # forget what just left a shorter window
+            hist[short, window[short]] = 0.0
+        count = np.minimum(self.z_count[s] + has_prev, self._tmax)
         w = np.where(count >= window, siso_process_noise(hist, window), p["w0"])
 
         # 2. update
@@ -146,13 +159,13 @@ class SisoBank:
             self.kind[s], self.x_prior[s], self.p_prior[s], self.p_post[s], y,
             p["v"], p["theta"], p["sigma"],
         )  # fmt: skip
-        clamp = self.clamp[s]
-        x = np.where(clamp, np.clip(x, 0.0, p["a_max"]), x)
+        x = np.where(self.clamp[s], np.clip(x, 0.0, p["a_max"]), x)
 
         # 3. predict (A = I) and 4. allocate
         alloc = allocate(x, y, p["c"], p["a_min"], p["a_max"], self.floor[s])
 
-        self.z_hist[s] = hist
+        if not contiguous:
+            self.z_hist[s] = hist
         self.z_count[s] = count
         self.has_prev[s] = True
         self.y_prev[s] = y
@@ -162,7 +175,7 @@ class SisoBank:
         self.p_prior[s] = p_post + w
         self.gain[s] = gain
         self.alloc[s] = alloc
-        return StepResult(in_force, x.copy(), alloc, gain)
+        return StepResult(in_force, x, alloc, gain)
 
 
 class MimoGroup:

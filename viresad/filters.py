@@ -23,10 +23,11 @@ def siso_process_noise(z_newest_first: np.ndarray, window: np.ndarray) -> np.nda
     Rounding can make mean(z^2) - mean(z)^2 slightly negative; it is clipped at 0.
     """
     t = window.astype(float)
-    mask = np.arange(z_newest_first.shape[1])[None, :] < window[:, None]
-    z = np.where(mask, z_newest_first, 0.0)
+    z = z_newest_first
+    if z.shape[1] > window.min():
+        z = np.where(np.arange(z.shape[1])[None, :] < window[:, None], z, 0.0)
     mean = z.sum(axis=1) / t
-    mean_sq = (z * z).sum(axis=1) / t
+    mean_sq = np.einsum("ij,ij->i", z, z) / t
     return np.maximum(mean_sq - mean * mean, 0.0) / t
 
 
@@ -54,32 +55,45 @@ def siso_update(
         P- = P + W stays bounded and still reports the current process noise.
     `p_post_old` is P(k-1|k-1), used only by `last`.
     """
+    innovation = y - x_prior
+    first = kind[0] if len(kind) else KALMAN
+    uniform = bool(np.all(kind == first))
+    if uniform:  # one filter on the whole host (the usual case): no masking
+        gain, p_post = _siso_gain(int(first), p_prior, p_post_old, innovation, v, theta, sigma)
+        return x_prior + gain * innovation, p_post, gain
     gain = np.empty_like(x_prior)
     p_post = np.empty_like(p_prior)
-    innovation = y - x_prior
     for code in np.unique(kind):
         m = kind == code
-        pp, vv = p_prior[m], v[m]
-        if code == KALMAN:
-            k = pp / (pp + vv)
-            p = (1.0 - k) * pp
-        elif code == HINF:
-            d = 1.0 - theta[m] * pp + pp / vv
-            k = pp / (vv * d)
-            p = pp / d
-        elif code == MCCKF:
-            e = innovation[m]
-            big_l = np.exp(-(e * e / vv) / (2.0 * sigma[m] ** 2))
-            k = big_l * pp / (vv + big_l * pp)
-            p = (1.0 - k) ** 2 * pp + k * k * vv
-        elif code == LAST:
-            k = np.ones_like(pp)
-            p = p_post_old[m]
-        else:  # pragma: no cover - codes come from KIND_CODES
-            raise ValueError(f"unknown filter code {code}")
-        gain[m] = k
-        p_post[m] = p
+        gain[m], p_post[m] = _siso_gain(
+            int(code), p_prior[m], p_post_old[m], innovation[m], v[m], theta[m], sigma[m]
+        )
     return x_prior + gain * innovation, p_post, gain
+
+
+def _siso_gain(
+    code: int,
+    pp: np.ndarray,
+    p_post_old: np.ndarray,
+    e: np.ndarray,
+    vv: np.ndarray,
+    theta: np.ndarray,
+    sigma: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """(K, P(k|k)) of one filter kind; see siso_update."""
+    if code == KALMAN:
+        k = pp / (pp + vv)
+        return k, (1.0 - k) * pp
+    if code == HINF:
+        d = 1.0 - theta * pp + pp / vv
+        return pp / (vv * d), pp / d
+    if code == MCCKF:
+        big_l = np.exp(-(e * e / vv) / (2.0 * sigma**2))
+        k = big_l * pp / (vv + big_l * pp)
+        return k, (1.0 - k) ** 2 * pp + k * k * vv
+    if code == LAST:
+        return np.ones_like(pp), p_post_old.copy()
+    raise ValueError(f"unknown filter code {code}")
 
 
 def mimo_process_noise(z_window: np.ndarray) -> np.ndarray:

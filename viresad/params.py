@@ -18,7 +18,7 @@ class FilterParams:
     a_max = 100.
     """
 
-    filter: str = "kalman"
+    filter: str = "mcckf"
     p0: float = 10.0  # initial error covariance P(0|0), %^2
     w0: float = 4.0  # process noise W used until `window` differences exist, %^2
     v: float = 1.0  # measurement noise V, %^2

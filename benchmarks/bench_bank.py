@@ -1,0 +1,82 @@
+"""Filter-bank throughput vs a per-domain pure-Python loop, and `viresad replay` wall time.
+
+    python benchmarks/bench_bank.py [--shared ../shared]
+
+Targets (issue: controllers): the bank >= 20x the loop at 10,000 domains; one PlanetLab day
+(~1,000 domains x 288 intervals) replayed in < 3 s on a 2-core machine.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from viresad.bank import SisoBank
+from viresad.params import FILTERS, FilterParams
+from viresad.reference import ScalarFilter
+
+
+def domain_params(n: int, kind: str) -> list[FilterParams]:
+    """All domains on one filter, or `mixed`: kalman, hinf, mcckf in turn (masked path)."""
+    kinds = FILTERS[:3] if kind == "mixed" else (kind,)
+    return [FilterParams(filter=kinds[i % len(kinds)]) for i in range(n)]
+
+
+def bench_bank(kind: str, n: int, steps: int, usage: np.ndarray) -> float:
+    bank = SisoBank()
+    slots = np.array([bank.add(p) for p in domain_params(n, kind)])
+    t0 = time.perf_counter()
+    for k in range(steps):
+        bank.step(slots, usage[k])
+    return n * steps / (time.perf_counter() - t0)
+
+
+def bench_loop(kind: str, n: int, steps: int, usage: np.ndarray) -> float:
+    filters = [ScalarFilter(p) for p in domain_params(n, kind)]
+    rows = usage.tolist()
+    t0 = time.perf_counter()
+    for k in range(steps):
+        row = rows[k]
+        for i, f in enumerate(filters):
+            f.step(row[i])
+    return n * steps / (time.perf_counter() - t0)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--shared", default=os.environ.get("VIRESAD_SHARED", "../shared"))
+    args = ap.parse_args()
+    rng = np.random.default_rng(1)
+    print(f"{'filter':>7} {'domains':>8} {'bank steps/s':>14} {'loop steps/s':>14} {'speed-up':>9}")
+    for kind in ("kalman", "hinf", "mcckf", "mixed"):
+        for n, steps in ((1, 2000), (100, 500), (10_000, 50)):
+            usage = np.clip(40 + 15 * rng.standard_normal((steps, n)), 0, 200)
+            bank = bench_bank(kind, n, steps, usage)
+            loop = bench_loop(kind, n, steps, usage)
+            print(f"{kind:>7} {n:>8} {bank:>14,.0f} {loop:>14,.0f} {bank / loop:>8.1f}x")
+
+    day = Path(args.shared) / "data" / "planetlab" / "20110303.csv.gz"
+    if not day.exists():
+        print(f"replay: skipped, {day} not found (pass --shared)")
+        return
+    for extra in ([], ["--out", os.devnull]):
+        cmd = [sys.executable, "-m", "viresad", "replay", str(day), *extra]
+        best = min(_wall(cmd) for _ in range(3))
+        label = " ".join(["viresad replay", day.name, *extra])
+        print(f"replay: {label}: {best:.2f} s wall (best of 3)")
+
+
+def _wall(cmd: list[str]) -> float:
+    t0 = time.perf_counter()
+    subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, timeout=120)
+    return time.perf_counter() - t0
+
+
+if __name__ == "__main__":
+    main()
