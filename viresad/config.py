@@ -57,7 +57,7 @@ class DemandConfig:
     trace_domain: str = ""  # trace: which domain of the file ("" = the first)
     clients: int = 700  # wl1/wl2: the paper's base client count
     step_clients: int = 500  # wl1/wl2: added at samples 10 and 30 for ~15 samples
-    pct_per_client: float = 0.03  # wl1/wl2: CPU demand of one client
+    pct_per_client: float = 0.05  # wl1/wl2: CPU demand of one client, %
 
 
 @dataclass(frozen=True)
