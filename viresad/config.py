@@ -108,7 +108,15 @@ class Config:
     log_level: str = "info"
 
     def params_for(self, name: str) -> FilterParams:
+        """SISO parameters of a domain: its own entry under domains:, else the defaults."""
         return self.domains.get(name, self.controller)
+
+    def effective_params(self, name: str) -> FilterParams:
+        """The parameters that govern a domain's allocation, its group's if it has one."""
+        for g in self.groups:
+            if name in g.domains:
+                return g.params
+        return self.params_for(name)
 
     @property
     def samples_per_interval(self) -> int:

@@ -78,5 +78,8 @@ class Backend(Protocol):
     def set_cap(self, domain: DomainRef, cap_pct: int) -> None:
         """Write one cap. Raises BackendError; the caller has validated cap_pct."""
 
+    def remove_cap(self, domain: DomainRef) -> None:
+        """Remove a domain's cap (Xen cap 0). Only for on_exit: restore/uncap."""
+
     def close(self) -> None:
         """Stop children and release resources; safe to call twice."""

@@ -1,0 +1,46 @@
+# viresad on a Xen Dom0. Install as /etc/viresad/host.yaml; see README "Running on Xen".
+# Units: percent of ONE physical CPU (100 = one pCPU; a 2-vCPU guest ranges 0..200).
+
+backend: xen
+xen:
+  xl: /usr/sbin/xl            # absolute paths: PATH is never searched
+  xentop: /usr/sbin/xentop
+  timeout_s: 5                # per xl call
+
+sample_period: 1              # seconds between xentop frames (whole seconds)
+interval: 5                   # seconds per control step (a multiple of sample_period)
+
+# Defaults for every guest (the paper's values).
+controller:
+  filter: mcckf               # kalman | hinf | mcckf | last
+  p0: 10                      # initial error covariance, %^2
+  w0: 4                       # process noise until `window` intervals exist, %^2
+  v: 1                        # measurement noise, %^2
+  window: 5                   # T, intervals in the process-noise window
+  theta: 0.7                  # hinf only; must be < 1/v
+  sigma: 100                  # mcckf only, kernel size in %
+  c: 0.8                      # cap = prediction / c (25 % headroom)
+  a_min: 20                   # never cap below this
+  a_max: 100                  # never cap above this (and never above 100 x max vCPUs)
+  clamp_state: true           # keep the estimate within [0, a_max]
+  floor_at_usage: false       # true: never cap below the usage just measured
+
+# Per-guest overrides, by xl domain name.
+domains: {}
+#  bigguest: {a_max: 400}
+
+# Guests estimated jointly (MIMO); a grouped guest takes its group's parameters.
+groups: {}
+#  rubis:
+#    domains: [rubis-web, rubis-db]
+#    filter: hinf
+#    theta: 0.1
+
+# Never touched (Domain-0 never is, whatever this says).
+exclude: []
+
+dry_run: false                # true: compute and export everything, write no cap
+on_exit: leave                # leave | restore (caps found at start) | uncap
+log_level: info
+metrics:
+  listen: "127.0.0.1:9717"    # "" disables; loopback only by default

@@ -1,0 +1,297 @@
+"""The control loop: samples in, caps out, on one timed schedule.
+
+Every `sample_period` the backend is polled and each domain's usage samples are added up;
+every `interval` (a whole number of sample periods) each domain's mean feeds the filter
+bank, and the next caps are validated and written where they changed. The loop sleeps to
+the next deadline, so the schedule does not drift; a late tick is logged and counted.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import replace
+
+import numpy as np
+
+from viresad.allocation import cap_problem, to_cap
+from viresad.backends.base import Backend, BackendError, DomainInfo, DomainRef
+from viresad.bank import DomainBank
+from viresad.clock import Clock
+from viresad.config import Config
+from viresad.metrics import DomainStatus, Metrics, Snapshot
+
+log = logging.getLogger("viresad.loop")
+
+DOM0_ID = 0
+ERROR_LOG_EVERY_S = 60.0
+DETAIL_DOMAINS = 4  # up to this many domains, the interval log line lists each one
+# Changing these needs a restart; a reload keeps the running values.
+RESTART_KEYS = ("backend", "xen", "fake", "sample_period", "interval", "metrics")
+
+
+class ControlLoop:
+    def __init__(self, config: Config, backend: Backend, clock: Clock, metrics: Metrics) -> None:
+        self.config = config
+        self.backend = backend
+        self.clock = clock
+        self.metrics = metrics
+        self.interval_index = 0
+        self._bank = DomainBank(config.params_for, config.groups)
+        self._identity: dict[str, DomainInfo] = {}  # controlled name -> current instance
+        self._sum: dict[str, float] = {}
+        self._count: dict[str, int] = {}
+        self._rt_sum: dict[str, float] = {}
+        self._rt_count: dict[str, int] = {}
+        self._cap_in_force: dict[DomainRef, int] = {}  # read at start or written by us
+        self._written: set[DomainRef] = set()
+        self.initial_caps: dict[DomainRef, int] = {}
+        self._status: dict[str, DomainStatus] = {}
+        self._error_logged_at: dict[tuple[str, str], float] = {}
+        self._polled_ok = False
+
+    # --- lifecycle ---------------------------------------------------------------------
+
+    def start(self) -> None:
+        self.backend.start()
+        try:
+            self.initial_caps = dict(self.backend.read_caps())
+            self._cap_in_force.update(self.initial_caps)
+        except BackendError as err:
+            self._backend_error(err)
+
+    def apply_config(self, new: Config) -> None:
+        """Take a reloaded config. Filters restart (they re-converge within a few intervals);
+        caps in force are kept."""
+        kept = {}
+        for key in RESTART_KEYS:
+            if getattr(new, key) != getattr(self.config, key):
+                log.warning("reload: %s changed; restart viresad to apply it", key)
+                kept[key] = getattr(self.config, key)
+        self.config = replace(new, **kept)
+        self._bank = DomainBank(self.config.params_for, self.config.groups)
+        for name in list(self._identity):
+            if not self._controllable(name, self._identity[name].ref.domid):
+                self._forget(name)
+
+    # --- sampling ----------------------------------------------------------------------
+
+    def _controllable(self, name: str, domid: int) -> bool:
+        return domid != DOM0_ID and name not in self.config.exclude
+
+    def tick(self) -> None:
+        """Poll the backend once and add its samples to the running interval."""
+        t0 = time.perf_counter()
+        ok = True
+        try:
+            poll = self.backend.poll()
+        except BackendError as err:
+            self._backend_error(err)
+            poll = None
+            ok = False
+        for err in getattr(self.backend, "drain_errors", list)():
+            self._backend_error(err)
+        if poll is not None:
+            self._track(poll.domains)
+            n = 0
+            for frame in poll.frames:
+                for ref, usage in frame.usage_pct:
+                    if self._is_current(ref):
+                        self._sum[ref.name] = self._sum.get(ref.name, 0.0) + usage
+                        self._count[ref.name] = self._count.get(ref.name, 0) + 1
+                        n += 1
+                for ref, rt in frame.response_time_s:
+                    if self._is_current(ref):
+                        self._rt_sum[ref.name] = self._rt_sum.get(ref.name, 0.0) + rt
+                        self._rt_count[ref.name] = self._rt_count.get(ref.name, 0) + 1
+            self.metrics.samples.inc(n)
+            self._polled_ok = True
+        self.metrics.subsystem("poll", ok, time.perf_counter() - t0)
+
+    def _is_current(self, ref: DomainRef) -> bool:
+        info = self._identity.get(ref.name)
+        return info is not None and info.ref == ref
+
+    def _track(self, domains: tuple[DomainInfo, ...]) -> None:
+        present = {d.ref.name: d for d in domains if self._controllable(d.ref.name, d.ref.domid)}
+        for name, info in list(self._identity.items()):
+            now = present.get(name)
+            if now is None:
+                log.info("domain %s (domid %d) vanished: state dropped", name, info.ref.domid)
+                self._forget(name)
+            elif now.ref != info.ref:
+                log.info("domain %s restarted as domid %d: filter starts over", name,
+                         now.ref.domid)  # fmt: skip
+                self._forget(name)
+        for name, info in present.items():
+            if name not in self._identity:
+                self._identity[name] = info
+            else:
+                self._identity[name] = info  # vCPU count may change
+
+    def _forget(self, name: str) -> None:
+        info = self._identity.pop(name, None)
+        self._bank.remove(name)
+        for acc in (self._sum, self._count, self._rt_sum, self._rt_count, self._status):
+            acc.pop(name, None)
+        if info is not None:
+            self._cap_in_force.pop(info.ref, None)
+            self._written.discard(info.ref)
+
+    # --- control -----------------------------------------------------------------------
+
+    def control_step(self) -> Snapshot:
+        t0 = time.perf_counter()
+        self.interval_index += 1
+        names = [n for n in self._count if n in self._identity]
+        usage = np.array([self._sum[n] / self._count[n] for n in names])
+        step = self._bank.step(names, usage) if names else None
+        caps_ok = True
+        if step is not None:
+            for i, name in enumerate(step.names):
+                info = self._identity[name]
+                params = self.config.effective_params(name)
+                limit = 100 * info.max_vcpus
+                cap = min(to_cap(float(step.allocation[i]), params.a_min, params.a_max), limit)
+                cap_shown = self._apply_cap(info, cap, params.a_min, params.a_max)
+                if cap_shown is None:  # not written: the previous cap stays in force
+                    caps_ok = False
+                    cap_shown = self._cap_in_force.get(info.ref, 0)
+                rt = None
+                if self._rt_count.get(name):
+                    rt = self._rt_sum[name] / self._rt_count[name]
+                self._status[name] = DomainStatus(
+                    name=name, domid=info.ref.domid, filter=params.filter,
+                    usage_pct=float(step.usage[i]), prediction_pct=float(step.prediction[i]),
+                    cap_pct=cap_shown, gain=float(step.gain[i]), response_time_s=rt,
+                )  # fmt: skip
+        for acc in (self._sum, self._count, self._rt_sum, self._rt_count):
+            acc.clear()
+        snapshot = Snapshot(
+            self.interval_index, self.clock.now(),
+            tuple(self._status[n] for n in sorted(self._status)),
+        )  # fmt: skip
+        self.metrics.publish(snapshot)
+        duration = time.perf_counter() - t0
+        self.metrics.intervals.inc()
+        self.metrics.step_duration.observe(duration)
+        self.metrics.subsystem("control", True, duration)
+        self.metrics.subsystem("caps", caps_ok, duration)
+        self.metrics.last_control.set(time.time())
+        self._log_interval(snapshot, len(names), duration)
+        return snapshot
+
+    def _apply_cap(self, info: DomainInfo, cap: int, a_min: float, a_max: float) -> int | None:
+        """Validate and write one cap if it changed; returns the cap now in force (None: failed)."""
+        ref = info.ref
+        problem = cap_problem(cap, a_min, a_max, info.max_vcpus)
+        if problem is not None:
+            self.metrics.cap_writes.labels("refused").inc()
+            self._rate_limited("set_cap", "refused", f"{ref.name}: not written: {problem}")
+            return None
+        if self.config.dry_run:
+            if self._cap_in_force.get(ref) != cap:
+                self.metrics.cap_writes.labels("dry_run").inc()
+            return cap
+        if self._cap_in_force.get(ref) == cap:
+            return cap
+        try:
+            self.backend.set_cap(ref, cap)
+        except BackendError as err:
+            self.metrics.cap_writes.labels("error").inc()
+            self._backend_error(err)
+            return None
+        self.metrics.cap_writes.labels("ok").inc()
+        self._cap_in_force[ref] = cap
+        self._written.add(ref)
+        return cap
+
+    # --- timed loop --------------------------------------------------------------------
+
+    def run(
+        self,
+        stop: threading.Event,
+        on_interval: Callable[[Snapshot], None] | None = None,
+        max_intervals: int | None = None,
+    ) -> None:
+        period = self.config.sample_period
+        per_interval = self.config.samples_per_interval
+        deadline = self.clock.now()
+        ticks = 0
+        while not stop.is_set():
+            deadline += period
+            self.clock.sleep_until(deadline, stop)
+            if stop.is_set():
+                break
+            self.tick()
+            ticks += 1
+            if ticks % per_interval == 0:
+                snapshot = self.control_step()
+                if on_interval is not None:
+                    on_interval(snapshot)
+                if max_intervals is not None and self.interval_index >= max_intervals:
+                    break
+            late = self.clock.now() - deadline
+            if late > period:
+                missed = int(late // period)
+                self.metrics.late_ticks.inc(missed)
+                log.warning("loop ran %.2f s late: %d sampling deadline(s) missed", late, missed)
+                deadline += missed * period
+                ticks += missed
+
+    # --- exit ----------------------------------------------------------------------------
+
+    def on_exit(self) -> None:
+        """Apply on_exit: leave the caps, restore those read at start, or uncap."""
+        mode = self.config.on_exit
+        if mode == "leave" or self.config.dry_run:
+            return
+        current = {info.ref for info in self._identity.values()}
+        if mode == "restore":
+            targets = {r: c for r, c in self.initial_caps.items() if r in current}
+            targets.update({r: 0 for r in self._written if r not in self.initial_caps})
+        else:
+            targets = {r: 0 for r in self._written}
+        for ref, cap in targets.items():
+            if self._cap_in_force.get(ref) == cap:
+                continue
+            try:
+                if cap == 0:
+                    self.backend.remove_cap(ref)
+                else:
+                    self.backend.set_cap(ref, cap)
+            except (BackendError, ValueError) as err:
+                log.error("on_exit %s: %s: %s", mode, ref.name, err)
+
+    # --- reporting -----------------------------------------------------------------------
+
+    def _backend_error(self, err: BackendError) -> None:
+        self.metrics.backend_errors.labels(err.operation, err.kind).inc()
+        self._rate_limited(err.operation, err.kind, str(err))
+
+    def _rate_limited(self, operation: str, kind: str, message: str) -> None:
+        now = time.monotonic()
+        key = (operation, kind)
+        last = self._error_logged_at.get(key)
+        if last is None or now - last >= ERROR_LOG_EVERY_S:
+            self._error_logged_at[key] = now
+            log.error("%s", message)
+
+    def _log_interval(self, snap: Snapshot, stepped: int, duration_s: float) -> None:
+        if not log.isEnabledFor(logging.INFO):
+            return
+        if len(snap.domains) <= DETAIL_DOMAINS:
+            parts = []
+            for d in snap.domains:
+                rt = f" mRT {d.response_time_s:.2f}s" if d.response_time_s is not None else ""
+                parts.append(f"{d.name} usage {d.usage_pct:5.1f}% pred {d.prediction_pct:5.1f}% "
+                             f"cap {d.cap_pct:3d}{rt}")  # fmt: skip
+            body = " | ".join(parts) or "no domains with samples"
+        else:
+            mean = np.mean([d.usage_pct for d in snap.domains])
+            body = (f"{len(snap.domains)} domains, {stepped} stepped, "
+                    f"mean usage {mean:.1f}%, step {duration_s * 1e3:.1f} ms")  # fmt: skip
+        dry = " [dry run]" if self.config.dry_run else ""
+        log.info("interval %d%s: %s", snap.interval, dry, body)
