@@ -1,0 +1,219 @@
+"""The control loop against a scripted backend: what is written, to whom, and when."""
+
+import math
+import threading
+
+import pytest
+
+from viresad.backends.base import BackendError, DomainInfo, DomainRef, Frame, Poll
+from viresad.clock import ManualClock
+from viresad.config import Config, build
+from viresad.loop import ControlLoop
+from viresad.metrics import Metrics
+
+
+class ScriptedBackend:
+    """Domains with a fixed usage each; records every cap call."""
+
+    name = "scripted"
+
+    def __init__(self, clock: ManualClock) -> None:
+        self.clock = clock
+        self.usage: dict[DomainRef, float] = {}
+        self.vcpus: dict[DomainRef, int] = {}
+        self.caps: dict[DomainRef, int] = {}
+        self.calls: list[tuple[str, DomainRef, int]] = []
+        self.missing: set[str] = set()  # domains without samples this poll
+        self.fail_set_cap = 0
+
+    def add(self, name: str, domid: int, usage: float, vcpus: int = 1, cap: int = 0):
+        ref = DomainRef(name, domid)
+        self.usage[ref], self.vcpus[ref], self.caps[ref] = usage, vcpus, cap
+        return ref
+
+    def remove(self, ref: DomainRef) -> None:
+        del self.usage[ref], self.vcpus[ref], self.caps[ref]
+
+    def start(self) -> None:
+        pass
+
+    def poll(self) -> Poll:
+        domains = tuple(DomainInfo(r, self.vcpus[r]) for r in self.usage)
+        rows = tuple((r, u) for r, u in self.usage.items() if r.name not in self.missing)
+        return Poll(domains, (Frame(self.clock.now(), rows),))
+
+    def read_caps(self) -> dict[DomainRef, int]:
+        return dict(self.caps)
+
+    def set_cap(self, domain: DomainRef, cap_pct: int) -> None:
+        if self.fail_set_cap:
+            self.fail_set_cap -= 1
+            raise BackendError("set_cap", "exit_status", "boom", ("xl",), 1, "stderr text")
+        self.calls.append(("set", domain, cap_pct))
+        self.caps[domain] = cap_pct
+
+    def remove_cap(self, domain: DomainRef) -> None:
+        self.calls.append(("remove", domain, 0))
+        self.caps[domain] = 0
+
+    def close(self) -> None:
+        pass
+
+
+def make(config: Config | None = None):
+    clock = ManualClock()
+    backend = ScriptedBackend(clock)
+    cfg = config or Config()
+    loop = ControlLoop(cfg, backend, clock, Metrics(process=False))
+    return loop, backend, clock
+
+
+def interval(loop: ControlLoop, clock: ManualClock, n: int = 1):
+    for _ in range(n):
+        for _ in range(loop.config.samples_per_interval):
+            clock.advance(loop.config.sample_period)
+            loop.tick()
+        snap = loop.control_step()
+    return snap
+
+
+def test_caps_follow_usage_and_dom0_is_never_touched():
+    loop, be, clock = make()
+    dom0 = be.add("Domain-0", 0, 50.0, vcpus=2)
+    web = be.add("web", 3, 40.0)
+    loop.start()
+    interval(loop, clock, 6)
+    assert all(ref != dom0 for _, ref, _ in be.calls)
+    assert be.caps[web] == round(40 / 0.8)
+    assert be.caps[dom0] == 0
+    # written only when it changed: the last intervals at steady usage wrote nothing new
+    n = len(be.calls)
+    interval(loop, clock, 3)
+    assert len(be.calls) == n
+
+
+def test_nothing_is_controlled_before_samples():
+    loop, be, clock = make()
+    be.add("web", 3, 40.0)
+    be.missing.add("web")
+    loop.start()
+    interval(loop, clock, 3)
+    assert be.calls == []
+
+
+def test_excluded_and_dry_run():
+    cfg = build({"exclude": ["db"], "dry_run": True}, "t")
+    loop, be, clock = make(cfg)
+    be.add("web", 3, 40.0)
+    be.add("db", 4, 40.0)
+    loop.start()
+    snap = interval(loop, clock, 4)
+    assert be.calls == []
+    assert [d.name for d in snap.domains] == ["web"]
+    assert snap.domains[0].cap_pct == 50  # exported as if written
+    assert (
+        loop.metrics.registry.get_sample_value("viresad_cap_writes_total", {"result": "dry_run"})
+        >= 1
+    )
+
+
+def test_missing_measurement_keeps_cap_and_filter_state():
+    loop, be, clock = make()
+    web = be.add("web", 3, 40.0)
+    loop.start()
+    snap = interval(loop, clock, 3)
+    before = snap.domains[0]
+    be.missing.add("web")
+    be.usage[web] = 90.0  # not seen: must not move anything
+    snap = interval(loop, clock, 2)
+    assert snap.domains[0] == before
+    assert be.caps[web] == before.cap_pct
+
+
+def test_reboot_starts_over_and_vanished_domain_is_dropped():
+    loop, be, clock = make()
+    old = be.add("web", 3, 40.0)
+    loop.start()
+    interval(loop, clock, 3)
+    be.remove(old)
+    new = be.add("web", 9, 40.0)  # same name, new domid
+    snap = interval(loop, clock, 1)
+    assert snap.domains[0].domid == 9
+    # fresh filter: prediction from x0 = a_max with the first gain, not the converged one
+    big_l = math.exp(-((40 - 100) ** 2) / (2 * 100**2))  # mcckf's first step from x0 = 100
+    assert snap.domains[0].gain == pytest.approx(big_l * 14 / (1 + big_l * 14))
+    assert any(ref == new for _, ref, _ in be.calls)
+    be.remove(new)
+    snap = interval(loop, clock, 1)
+    assert snap.domains == ()
+
+
+def test_failed_write_keeps_old_cap_and_is_counted_and_retried():
+    loop, be, clock = make()
+    web = be.add("web", 3, 40.0)
+    loop.start()
+    be.fail_set_cap = 1
+    interval(loop, clock, 1)
+    m = loop.metrics.registry
+    assert (
+        m.get_sample_value(
+            "viresad_backend_errors_total", {"operation": "set_cap", "kind": "exit_status"}
+        )
+        == 1
+    )
+    assert be.caps[web] == 0
+    interval(loop, clock, 1)
+    assert be.caps[web] > 0  # retried next interval
+
+
+def test_cap_respects_vcpus_and_a_max():
+    cfg = build({"controller": {"a_max": 400}}, "t")
+    loop, be, clock = make(cfg)
+    web = be.add("web", 3, 190.0, vcpus=2)
+    loop.start()
+    interval(loop, clock, 4)
+    assert be.caps[web] == 200  # 190 / 0.8 > 100 x 2 vCPUs
+
+
+def test_on_exit_restore_and_uncap():
+    cfg = build({"on_exit": "restore"}, "t")
+    loop, be, clock = make(cfg)
+    web = be.add("web", 3, 40.0, cap=80)
+    db = be.add("db", 4, 40.0, cap=0)
+    loop.start()
+    interval(loop, clock, 3)
+    assert be.caps[web] != 80 and be.caps[db] != 0
+    loop.on_exit()
+    assert be.caps[web] == 80 and be.caps[db] == 0
+    cfg = build({"on_exit": "uncap"}, "t")
+    loop, be, clock = make(cfg)
+    web = be.add("web", 3, 40.0, cap=80)
+    loop.start()
+    interval(loop, clock, 2)
+    loop.on_exit()
+    assert be.caps[web] == 0
+
+
+def test_run_sleeps_to_deadlines_and_stops():
+    loop, be, clock = make()
+    be.add("web", 3, 40.0)
+    loop.start()
+    stop = threading.Event()
+    seen = []
+    loop.run(stop, seen.append, max_intervals=3)
+    assert [s.interval for s in seen] == [1, 2, 3]
+    assert clock.now() == pytest.approx(15.0)  # 3 intervals of 5 s, no drift
+
+
+def test_mimo_group_is_stepped_jointly():
+    cfg = build({"groups": {"app": {"domains": ["web", "db"], "filter": "kalman"}}}, "t")
+    loop, be, clock = make(cfg)
+    be.add("web", 3, 40.0)
+    be.add("db", 4, 20.0)
+    loop.start()
+    snap = interval(loop, clock, 5)
+    caps = {d.name: d.cap_pct for d in snap.domains}
+    assert caps == {"web": 50, "db": 25}
+    be.missing.add("db")  # a group with a member missing is not stepped
+    before = interval(loop, clock, 1)
+    assert before.domains == snap.domains
