@@ -12,11 +12,20 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 
 import psutil
-from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
+from prometheus_client import (
+    CollectorRegistry,
+    Counter,
+    Gauge,
+    Histogram,
+    disable_created_metrics,
+)
 from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily
 from prometheus_client.registry import Collector
 
 from viresad import __version__
+
+# `*_created` series add a timestamp per counter and nothing a dashboard of this daemon needs.
+disable_created_metrics()
 
 
 @dataclass(frozen=True)
