@@ -1,0 +1,766 @@
+"""An in-process simulated Xen host behind the Backend protocol (`backend: fake`).
+
+It is the default on a machine without Xen, Xen's stand-in in tests, and the plant of
+closed-loop experiments, so everything is deterministic given `FakeConfig.seed` and the
+clock: virtual time starts at `clock.now()` when `start()` is called and advances in whole
+`sample_period_s` steps when the backend is polled (or touched: a cap write or a lifecycle
+change first simulates up to the clock, so it takes effect from that moment on).
+
+Domains. Domain-0 (domid 0) has a constant usage of `DOM0_USAGE_PCT` and no cap. Each
+`FakeConfig.domains` entry becomes a guest with domids 1, 2, ... in order; created (or
+rebooted) domains get the next domid, never reused. Like xentop, the first period after
+`start()` gives no sample for anyone and the first period of a new or rebooted domain
+gives none for it (it is simulated, just not reported).
+
+Demand, percent of one pCPU, from `DemandConfig.model`, evaluated at the middle of each
+sample period, model time t = seconds since `start()` (the same for all domains, so a
+created or rebooted domain joins the running schedule):
+
+* `constant`: `pct`; `step`: `pct` before `at_s`, `step_pct` from then on;
+  `sine`: `pct + amplitude_pct * sin(2 pi t / period_s)`.
+* `trace`: the rows of `trace_domain` (or the file's first domain) of a `read_trace` CSV;
+  each row's usage holds until the next row's time, the last row for the median row
+  spacing; then the trace wraps around. The trace's first row is at model time 0.
+* `wl1`, `wl2`: the paper's client schedule (paper-notes.md, "RUBiS client"):
+  `clients`, plus `step_clients` during samples 10-25 and 30-45 of 5 s (t mod 250 s in
+  [50, 125) or [150, 225)), repeating every 250 s; demand = clients * `pct_per_client`.
+  WL1's exponential think time (mean 7 s over hundreds of clients) makes the aggregate
+  smooth: the schedule plus the additive noise below. The paper only says WL2 uses "a
+  custom think time" from the RUBiS workload files; its SISO mean response times are 3-4x
+  WL1's at the same client counts, i.e. burstier load. WL2 is therefore the same schedule
+  times an independent mean-one lognormal factor per sample, exp(s Z - s^2/2) with
+  s = `WL2_SIGMA` = 0.4 (about 40 % per-second burstiness, 18 % over a 5-s interval).
+
+Then Gaussian noise of std `noise_pct` is added per sample, and demand is clipped to
+[0, 100 * vcpus]. Randomness is counter-based: the normals of domain D for samples
+[256 b, 256 (b + 1)) come from a Generator seeded with (seed, hash of D's name, b). A
+domain's demand therefore depends only on the seed, its name and its config: adding a
+domain does not change another's, a reboot keeps the workload, and `true_demand_pct` can
+look at any window (past or future) without disturbing the simulation.
+
+Caps and backlog. The effective limit is the cap, or 100 * vcpus when uncapped (a cap
+written in the middle of a period counts for the rest of that period, time-weighted).
+served = min(demand + backlog, limit); the unserved part is carried as backlog and served
+later, when the limit allows. The backlog is bounded at `BACKLOG_BOUND_S` = 60 s worth of
+the domain's nominal mean demand (`DomainStats.backlog_bound_pct_s`; constant: pct, step:
+the larger level, sine: pct, trace: its time-weighted mean, wl1/wl2: the schedule's time
+average, at least 1 %): older requests time out and their work is dropped (counted in
+`DomainStats.dropped_pct_s`). So demand = served + backlog + dropped, always.
+
+Response time: the authors' own simulation plant (paper-notes.md, "Their simulation
+plant"), with the backlog counted as offered load: g = (demand + backlog) / limit, and
+mRT = exp(gamma (g - f)) if g < 0.8 else 1 + gamma (g - f), f = 0.8, gamma = 10 s
+(continuous at g = 0.8, where mRT = 1 s; the paper's SLO is mRT < 0.5 s, i.e. g < 0.73).
+
+Cost: state lives in numpy arrays over domains; a poll costs a few dozen vector
+operations per elapsed sample period plus building the frames.
+"""
+
+from __future__ import annotations
+
+import gc
+import hashlib
+import math
+import numbers
+import threading
+from collections import deque
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from viresad.backends.base import BackendError, DomainInfo, DomainRef, Frame, Poll
+from viresad.clock import Clock
+from viresad.config import DEMAND_MODELS, FakeConfig, FakeDomainConfig
+from viresad.trace import Trace, read_trace
+
+__all__ = [
+    "BACKLOG_BOUND_S",
+    "DOM0_REF",
+    "DOM0_USAGE_PCT",
+    "FAULT_OPERATIONS",
+    "RT_F",
+    "RT_GAMMA",
+    "WL2_SIGMA",
+    "DomainStats",
+    "FakeBackend",
+    "response_time_s",
+    "wl_clients",
+]
+
+DOM0_NAME = "Domain-0"
+DOM0_REF = DomainRef(DOM0_NAME, 0)
+DOM0_VCPUS = 1
+DOM0_USAGE_PCT = 2.0  # Domain-0's own constant usage (xenstored, backends), % of one pCPU
+
+WL_PERIOD_S = 250.0  # the paper's experiment length; the schedule repeats
+WL_STEP_WINDOWS_S = ((50.0, 125.0), (150.0, 225.0))  # samples 10-25 and 30-45 of 5 s
+WL2_SIGMA = 0.4  # log-std of WL2's per-sample multiplicative burstiness
+
+RT_F = 0.8  # the plant's knee, utilisation
+RT_GAMMA = 10.0  # seconds
+
+BACKLOG_BOUND_S = 60.0  # requests older than this time out
+MIN_MEAN_PCT = 1.0  # floor of the nominal mean demand used for the backlog bound
+
+NOISE_BLOCK = 256  # samples per counter-based random block
+FAULT_OPERATIONS = ("poll", "read_caps", "set_cap", "remove_cap")
+_EPS = 1e-9  # tolerance, in periods, when counting completed periods of a float clock
+
+
+@dataclass(frozen=True)
+class DomainStats:
+    """Accounting of one domain instance since it was created (work in %·s)."""
+
+    ref: DomainRef
+    vcpus: int
+    cap_pct: int  # 0 = uncapped
+    limit_pct: float  # cap, or 100 * vcpus
+    demand_pct_s: float  # total demand of the completed periods
+    served_pct_s: float
+    backlog_pct_s: float  # carried into the period in progress
+    dropped_pct_s: float  # timed out (backlog above the bound)
+    backlog_bound_pct_s: float
+
+
+@dataclass
+class _Fault:  # mutable bookkeeping, not a snapshot
+    kind: str
+    remaining: int
+    every: int
+    calls: int = 0
+
+
+def response_time_s(offered_pct: np.ndarray, limit_pct: np.ndarray) -> np.ndarray:
+    """The authors' plant: mean response time for offered load (demand + backlog)."""
+    g = np.asarray(offered_pct, dtype=float) / limit_pct
+    low = np.exp(RT_GAMMA * (np.minimum(g, RT_F) - RT_F))
+    return np.where(g < RT_F, low, 1.0 + RT_GAMMA * (g - RT_F))
+
+
+def wl_clients(t_s: np.ndarray, clients: float, step_clients: float) -> np.ndarray:
+    """WL1/WL2 client count at model time t: base plus the two steps, every 250 s."""
+    phase = np.mod(np.asarray(t_s, dtype=float), WL_PERIOD_S)
+    high = np.zeros(phase.shape, dtype=bool)
+    for lo, hi in WL_STEP_WINDOWS_S:
+        high |= (phase >= lo) & (phase < hi)
+    return clients + step_clients * high
+
+
+_WL_STEP_FRACTION = sum(hi - lo for lo, hi in WL_STEP_WINDOWS_S) / WL_PERIOD_S
+
+
+def _name_key(name: str) -> int:
+    digest = hashlib.blake2b(name.encode("utf-8", "surrogateescape"), digest_size=8).digest()
+    return int.from_bytes(digest, "little")
+
+
+def _noise_block(seed_words: tuple[int, int], key: int, block: int) -> np.ndarray:
+    """Standard normals (2, NOISE_BLOCK) of one domain: [0] additive, [1] WL2 burstiness."""
+    rng = np.random.default_rng([*seed_words, key, block])
+    return rng.standard_normal((2, NOISE_BLOCK))
+
+
+def _trace_rows(trace: Trace, domain: str) -> tuple[np.ndarray, np.ndarray]:
+    names = trace.domains()
+    wanted = domain or names[0]
+    rows = [i for i, d in enumerate(trace.domain) if d == wanted]
+    if not rows:
+        raise ValueError(
+            f"{trace.path}: no rows for domain {wanted!r} (domains: {', '.join(names[:10])})"
+        )
+    idx = np.asarray(rows, dtype=np.intp)
+    return trace.time_s[idx].astype(float), trace.usage_pct[idx].astype(float)
+
+
+class _DemandTable:
+    """Vectorised demand of a fixed list of domains at sample indices [k0, k1)."""
+
+    def __init__(
+        self,
+        specs: Sequence[FakeDomainConfig],
+        *,
+        seed_words: tuple[int, int],
+        sample_period_s: float,
+        load_trace: Callable[[str], Trace],
+        noise_cache: dict[int, tuple[int, np.ndarray]],
+    ) -> None:
+        n = len(specs)
+        self.n = n
+        self._sp = sample_period_s
+        self._seed_words = seed_words
+        self._keys = [_name_key(s.name) for s in specs]
+        self._cache = noise_cache
+        self._zblock = -1
+        self._z = np.zeros((n, 2, NOISE_BLOCK))
+        self._noisy = [s.noise_pct > 0 or s.demand.model == "wl2" for s in specs]
+        self.noise_pct = np.array([s.noise_pct for s in specs], dtype=float)
+        self.max_pct = np.array([100.0 * s.vcpus for s in specs], dtype=float)
+        self.mean_pct = np.zeros(n)
+        by_model: dict[str, list[int]] = {}
+        for i, s in enumerate(specs):
+            by_model.setdefault(s.demand.model, []).append(i)
+        self._groups: list[tuple[str, np.ndarray, dict[str, np.ndarray]]] = []
+        for model, rows in by_model.items():
+            idx = np.asarray(rows, dtype=np.intp)
+            dem = [specs[i].demand for i in rows]
+
+            def col(field: str, dem: list = dem) -> np.ndarray:
+                return np.array([float(getattr(d, field)) for d in dem])
+
+            p: dict[str, np.ndarray] = {}
+            if model == "constant":
+                p["pct"] = col("pct")
+                mean = p["pct"]
+            elif model == "step":
+                p.update(pct=col("pct"), step_pct=col("step_pct"), at_s=col("at_s"))
+                mean = np.maximum(p["pct"], p["step_pct"])
+            elif model == "sine":
+                p.update(pct=col("pct"), amp=col("amplitude_pct"), period=col("period_s"))
+                mean = p["pct"]
+            elif model in ("wl1", "wl2"):
+                p.update(base=col("clients"), step=col("step_clients"), ppc=col("pct_per_client"))
+                mean = (p["base"] + _WL_STEP_FRACTION * p["step"]) * p["ppc"]
+            else:  # trace
+                p, mean = self._trace_params(dem, load_trace)
+            self.mean_pct[idx] = mean
+            self._groups.append((model, idx, p))
+        self.mean_pct = np.clip(self.mean_pct, MIN_MEAN_PCT, np.maximum(self.max_pct, 1.0))
+
+    @staticmethod
+    def _trace_params(
+        dem: list, load_trace: Callable[[str], Trace]
+    ) -> tuple[dict[str, np.ndarray], np.ndarray]:
+        # All traces of the group in one flat array: domain j's rows sit at keys
+        # offset_j + (time - first time), in [offset_j, offset_j + duration_j).
+        keys, usage, offsets, durations, means = [], [], [], [], []
+        offset = 0.0
+        for d in dem:
+            times, u = _trace_rows(load_trace(d.path), d.trace_domain)
+            rel = times - times[0]
+            hold = float(np.median(np.diff(times))) if len(times) > 1 else 1.0
+            duration = float(rel[-1] + hold)
+            keys.append(offset + rel)
+            usage.append(u)
+            offsets.append(offset)
+            durations.append(duration)
+            means.append(float(np.sum(u * np.diff(np.append(rel, duration))) / duration))
+            offset += duration + 1.0
+        p = {
+            "keys": np.concatenate(keys),
+            "usage": np.concatenate(usage),
+            "offset": np.asarray(offsets),
+            "duration": np.asarray(durations),
+        }
+        return p, np.asarray(means)
+
+    def _block(self, block: int) -> np.ndarray:
+        if block != self._zblock:
+            for i, key in enumerate(self._keys):
+                if not self._noisy[i]:
+                    continue
+                hit = self._cache.get(key)
+                if hit is None or hit[0] != block:
+                    hit = (block, _noise_block(self._seed_words, key, block))
+                    self._cache[key] = hit
+                self._z[i] = hit[1]
+            self._zblock = block
+        return self._z
+
+    def normals(self, k0: int, k1: int) -> np.ndarray:
+        """(2, k1 - k0, n) standard normals of samples [k0, k1)."""
+        parts = []
+        k = k0
+        while k < k1:
+            b = k // NOISE_BLOCK
+            end = min(k1, (b + 1) * NOISE_BLOCK)
+            parts.append(self._block(b)[:, :, k - b * NOISE_BLOCK : end - b * NOISE_BLOCK])
+            k = end
+        z = parts[0] if len(parts) == 1 else np.concatenate(parts, axis=2)
+        return z.transpose(1, 2, 0)
+
+    def demand(self, k0: int, k1: int) -> np.ndarray:
+        """(k1 - k0, n) demand, % of one pCPU, of samples [k0, k1) (k0 >= 0)."""
+        m = k1 - k0
+        out = np.empty((m, self.n))
+        if self.n == 0 or m <= 0:
+            return out
+        t = (np.arange(k0, k1, dtype=float) + 0.5) * self._sp
+        tt = t[:, None]
+        z = self.normals(k0, k1)
+        for model, idx, p in self._groups:
+            if model == "constant":
+                out[:, idx] = p["pct"]
+            elif model == "step":
+                out[:, idx] = np.where(tt < p["at_s"], p["pct"], p["step_pct"])
+            elif model == "sine":
+                out[:, idx] = p["pct"] + p["amp"] * np.sin(2.0 * math.pi * tt / p["period"])
+            elif model in ("wl1", "wl2"):
+                high = wl_clients(t, 0.0, 1.0)[:, None]
+                level = (p["base"] + p["step"] * high) * p["ppc"]
+                if model == "wl2":
+                    level = level * np.exp(WL2_SIGMA * z[1][:, idx] - 0.5 * WL2_SIGMA**2)
+                out[:, idx] = level
+            else:
+                q = p["offset"] + np.mod(tt, p["duration"])
+                row = np.searchsorted(p["keys"], q, side="right") - 1
+                out[:, idx] = p["usage"][row]
+        out += self.noise_pct * z[0]
+        np.clip(out, 0.0, self.max_pct, out=out)
+        return out
+
+
+def _check_spec(spec: FakeDomainConfig) -> None:
+    if not isinstance(spec, FakeDomainConfig):
+        raise ValueError(f"not a FakeDomainConfig: {spec!r}")
+    if not isinstance(spec.name, str) or not spec.name:
+        raise ValueError(f"domain name must be a non-empty string, got {spec.name!r}")
+    if spec.name == DOM0_NAME:
+        raise ValueError(f"{DOM0_NAME!r} is reserved")
+    if isinstance(spec.vcpus, bool) or not isinstance(spec.vcpus, int) or spec.vcpus < 1:
+        raise ValueError(f"{spec.name}: vcpus must be an int >= 1, got {spec.vcpus!r}")
+    if not (spec.noise_pct >= 0 and math.isfinite(spec.noise_pct)):
+        raise ValueError(f"{spec.name}: noise_pct must be >= 0, got {spec.noise_pct!r}")
+    if not _is_int(spec.cap_pct) or not 0 <= spec.cap_pct <= 100 * spec.vcpus:
+        raise ValueError(f"{spec.name}: cap_pct must be an int in [0, {100 * spec.vcpus}]")
+    d = spec.demand
+    if d.model not in DEMAND_MODELS:
+        raise ValueError(f"{spec.name}: unknown demand model {d.model!r}")
+    if d.model == "sine" and not d.period_s > 0:
+        raise ValueError(f"{spec.name}: sine period_s must be > 0")
+    if d.model == "trace" and not d.path:
+        raise ValueError(f"{spec.name}: a trace demand needs a path")
+
+
+def _is_int(value: object) -> bool:
+    return isinstance(value, numbers.Integral) and not isinstance(value, bool | np.bool_)
+
+
+class FakeBackend:
+    """A simulated Xen host; see the module docstring for the model.
+
+    Besides the Backend protocol: `add_domain`, `remove_domain`, `reboot_domain`,
+    `inject_fault`/`clear_faults`, `true_demand_pct`, `domain_stats`, `domain_ref`, and
+    `cap_writes` (every successful cap write as (virtual time, domain, cap); 0 = removed).
+    """
+
+    name = "fake"
+    # Frames kept for the next poll (a virtual day at 1 s); older ones are dropped and
+    # counted in `frames_dropped`.
+    MAX_QUEUED_FRAMES = 86_400
+
+    def __init__(self, config: FakeConfig, clock: Clock, sample_period_s: float = 1.0) -> None:
+        sp = float(sample_period_s)
+        if not (sp > 0 and math.isfinite(sp)):
+            raise ValueError(f"sample_period_s must be > 0, got {sample_period_s!r}")
+        if not _is_int(config.seed):
+            raise ValueError(f"seed must be an int, got {config.seed!r}")
+        self.config = config
+        self.clock = clock
+        self.sample_period_s = sp
+        self.cap_writes: list[tuple[float, DomainRef, int]] = []
+        self.frames_dropped = 0
+        self._lock = threading.RLock()
+        seed = int(config.seed)
+        self._seed_words = (abs(seed), int(seed < 0))
+        self._started = False
+        self._closed = False
+        self._t0 = 0.0  # virtual time of start()
+        self._k = 0  # completed periods; period k is [t0 + k sp, t0 + (k + 1) sp)
+        self._next_domid = 1
+        self._traces: dict[str, Trace] = {}
+        self._noise_cache: dict[int, tuple[int, np.ndarray]] = {}
+        self._oracles: dict[FakeDomainConfig, _DemandTable] = {}
+        self._faults: dict[str, _Fault] = {}
+        self._pending: deque[Frame] = deque(maxlen=self.MAX_QUEUED_FRAMES)
+        # per-domain state, in domid order
+        self._specs: list[FakeDomainConfig] = []
+        self._refs: list[DomainRef] = []
+        self._index: dict[str, int] = {}  # name -> row
+        self._by_domid: dict[int, int] = {}  # domid -> row
+        self._vcpus = np.zeros(0, dtype=np.int64)
+        self._cap = np.zeros(0, dtype=np.int64)
+        self._backlog = np.zeros(0)  # % over one period (= %·s / sp)
+        self._first_valid = np.zeros(0, dtype=np.int64)  # first reported period
+        self._lim_dirty = np.zeros(0, dtype=bool)  # limit changed in the period in progress
+        self._lim_acc = np.zeros(0)  # integral of the old limits over that period, %·s
+        self._lim_since = np.zeros(0)  # time of the last change
+        self._demand_sum = np.zeros(0)
+        self._served_sum = np.zeros(0)
+        self._dropped_sum = np.zeros(0)
+        self._infos: tuple[DomainInfo, ...] = ()
+        names = [d.name for d in config.domains]
+        if len(set(names)) != len(names):
+            raise ValueError("duplicate domain names in FakeConfig.domains")
+        for spec in config.domains:
+            _check_spec(spec)
+            self._append(spec, spec.cap_pct)
+        self._rebuild()
+
+    # ------------------------------------------------------------------ Backend protocol
+
+    def start(self) -> None:
+        with self._lock:
+            if self._closed:
+                raise RuntimeError("FakeBackend is closed")
+            if self._started:
+                return
+            self._t0 = float(self.clock.now())
+            self._k = 0
+            self._first_valid[:] = 1
+            self._lim_dirty[:] = False
+            self._started = True
+
+    def poll(self) -> Poll:
+        with self._lock:
+            if not self._started or self._closed:
+                return Poll(domains=self._infos)
+            self._advance()
+            frames = tuple(self._pending)
+            self._pending.clear()
+            self._maybe_fail("poll")  # the frames of a failed poll are lost
+            return Poll(domains=self._infos, frames=frames)
+
+    def read_caps(self) -> dict[DomainRef, int]:
+        with self._lock:
+            self._maybe_fail("read_caps")
+            caps = {DOM0_REF: 0}
+            caps.update(zip(self._refs, self._cap.tolist(), strict=True))
+            return caps
+
+    def set_cap(self, domain: DomainRef, cap_pct: int) -> None:
+        if not _is_int(cap_pct):
+            raise ValueError(f"cap must be an int, got {cap_pct!r}")
+        with self._lock:
+            i = self._lookup(domain, "set_cap")
+            limit = 100 * int(self._vcpus[i])
+            if not 1 <= cap_pct <= limit:
+                raise ValueError(f"cap {cap_pct} outside 1..{limit} for {domain.name!r}")
+            self._maybe_fail("set_cap")
+            self._write_cap(i, int(cap_pct))
+
+    def remove_cap(self, domain: DomainRef) -> None:
+        with self._lock:
+            i = self._lookup(domain, "remove_cap")
+            self._maybe_fail("remove_cap")
+            self._write_cap(i, 0)
+
+    def close(self) -> None:
+        with self._lock:
+            self._closed = True
+
+    # ------------------------------------------------------------------ test/experiment API
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    @property
+    def simulated_until_s(self) -> float:
+        """Virtual time up to which periods have been simulated."""
+        return self._t0 + self._k * self.sample_period_s
+
+    def domain_ref(self, name: str) -> DomainRef:
+        with self._lock:
+            return self._refs[self._require(name)]
+
+    def add_domain(self, spec: FakeDomainConfig) -> DomainRef:
+        """Create a domain now (next domid); its first period is not reported."""
+        _check_spec(spec)
+        with self._lock:
+            if spec.name in self._index:
+                raise ValueError(f"domain {spec.name!r} already exists")
+            self._advance()
+            ref = self._append(spec, spec.cap_pct)
+            self._rebuild()
+            return ref
+
+    def remove_domain(self, name: str) -> None:
+        with self._lock:
+            i = self._require(name)
+            self._advance()
+            self._delete(i)
+            self._rebuild()
+
+    def reboot_domain(self, name: str) -> DomainRef:
+        """Same name and workload, new domid, cap 0, backlog 0; first period not reported."""
+        with self._lock:
+            i = self._require(name)
+            self._advance()
+            spec = self._specs[i]
+            self._delete(i)
+            ref = self._append(spec, 0)
+            self._rebuild()
+            return ref
+
+    def inject_fault(
+        self, operation: str, kind: str = "exit_status", count: int = 1, every: int = 0
+    ) -> None:
+        """Make calls of `operation` (poll, read_caps, set_cap, remove_cap) raise
+        BackendError(operation, kind): the next `count` calls, or, with every=N > 0,
+        every Nth call from now on (count ignored) until `clear_faults`. Replaces an
+        earlier fault of the same operation. A failed poll loses its frames (the
+        simulation still advances); a failed cap write changes nothing."""
+        if operation not in FAULT_OPERATIONS:
+            raise ValueError(f"operation must be one of {', '.join(FAULT_OPERATIONS)}")
+        if not _is_int(every) or every < 0:
+            raise ValueError(f"every must be an int >= 0, got {every!r}")
+        if every == 0 and (not _is_int(count) or count < 1):
+            raise ValueError(f"count must be an int >= 1, got {count!r}")
+        with self._lock:
+            self._faults[operation] = _Fault(kind, int(count), int(every))
+
+    def clear_faults(self, operation: str | None = None) -> None:
+        with self._lock:
+            if operation is None:
+                self._faults.clear()
+            else:
+                self._faults.pop(operation, None)
+
+    def true_demand_pct(self, name: str, t0_s: float, t1_s: float) -> float:
+        """Mean demand (noise included, backlog excluded) of a current domain over the
+        virtual-time window [t0_s, t1_s), past or future, weighted by overlap with the
+        sample periods. Does not touch the simulation's state or random stream."""
+        with self._lock:
+            spec = self._specs[self._require(name)]
+            if not self._started:
+                raise RuntimeError("true_demand_pct needs a started backend")
+            sp = self.sample_period_s
+            a = (float(t0_s) - self._t0) / sp
+            b = (float(t1_s) - self._t0) / sp
+            if not b > a:
+                raise ValueError(f"empty window [{t0_s}, {t1_s})")
+            if a < -_EPS:
+                raise ValueError(f"window starts before start() at {self._t0:g} s")
+            a = max(a, 0.0)
+            table = self._oracles.get(spec)
+            if table is None:
+                table = self._table_for([spec], {})
+                self._oracles[spec] = table
+            k_lo, k_hi = math.floor(a), math.ceil(b)
+            d = table.demand(k_lo, k_hi)[:, 0]
+            k = np.arange(k_lo, k_hi, dtype=float)
+            w = np.clip(np.minimum(k + 1.0, b) - np.maximum(k, a), 0.0, 1.0)
+            return float(np.dot(w, d) / np.sum(w))
+
+    def domain_stats(self, name: str) -> DomainStats:
+        """Accounting of a current domain, after simulating up to the clock (the frames
+        stay queued for the next poll)."""
+        with self._lock:
+            self._advance()
+            i = self._require(name)
+            sp = self.sample_period_s
+            return DomainStats(
+                ref=self._refs[i],
+                vcpus=int(self._vcpus[i]),
+                cap_pct=int(self._cap[i]),
+                limit_pct=float(self._limits()[i]),
+                demand_pct_s=float(self._demand_sum[i]),
+                served_pct_s=float(self._served_sum[i]),
+                backlog_pct_s=float(self._backlog[i] * sp),
+                dropped_pct_s=float(self._dropped_sum[i]),
+                backlog_bound_pct_s=float(self._bound[i] * sp),
+            )
+
+    # ------------------------------------------------------------------ internals
+
+    def _require(self, name: str) -> int:
+        i = self._index.get(name)
+        if i is None:
+            raise KeyError(f"no domain named {name!r}")
+        return i
+
+    def _lookup(self, domain: DomainRef, operation: str) -> int:
+        if not isinstance(domain, DomainRef):
+            raise ValueError(f"not a DomainRef: {domain!r}")
+        if domain.domid == 0:
+            raise ValueError(f"refusing to cap domid 0 ({DOM0_NAME})")
+        i = self._by_domid.get(domain.domid)
+        if i is None:
+            raise BackendError(operation, "not_found", f"no domain with domid {domain.domid}")
+        ref = self._refs[i]
+        if ref.name != domain.name:
+            raise BackendError(
+                operation, "identity", f"domid {domain.domid} is {ref.name!r}, not {domain.name!r}"
+            )
+        return i
+
+    def _maybe_fail(self, operation: str) -> None:
+        fault = self._faults.get(operation)
+        if fault is None:
+            return
+        fault.calls += 1
+        if fault.every > 0:
+            fail = fault.calls % fault.every == 0
+        else:
+            fail = True
+            fault.remaining -= 1
+            if fault.remaining <= 0:
+                del self._faults[operation]
+        if fail:
+            raise BackendError(operation, fault.kind, "injected fault", command=("fake", operation))
+
+    def _write_cap(self, i: int, cap: int) -> None:
+        self._advance()
+        now = float(self.clock.now())
+        old = int(self._cap[i])
+        old_limit = float(old if old > 0 else 100 * int(self._vcpus[i]))
+        self._cap[i] = cap
+        if self._started:
+            start = self.simulated_until_s
+            t = min(max(now, start), start + self.sample_period_s)
+            if not self._lim_dirty[i]:
+                self._lim_dirty[i] = True
+                self._lim_acc[i] = 0.0
+                self._lim_since[i] = start
+            self._lim_acc[i] += old_limit * (t - self._lim_since[i])
+            self._lim_since[i] = t
+        self.cap_writes.append((now, self._refs[i], cap))
+
+    def _limits(self) -> np.ndarray:
+        return np.where(self._cap > 0, self._cap, 100 * self._vcpus).astype(float)
+
+    def _table_for(
+        self, specs: Sequence[FakeDomainConfig], cache: dict[int, tuple[int, np.ndarray]]
+    ) -> _DemandTable:
+        return _DemandTable(
+            specs,
+            seed_words=self._seed_words,
+            sample_period_s=self.sample_period_s,
+            load_trace=self._load_trace,
+            noise_cache=cache,
+        )
+
+    def _load_trace(self, path: str) -> Trace:
+        trace = self._traces.get(path)
+        if trace is None:
+            trace = read_trace(path)
+            self._traces[path] = trace
+        return trace
+
+    def _append(self, spec: FakeDomainConfig, cap: int) -> DomainRef:
+        ref = DomainRef(spec.name, self._next_domid)
+        self._next_domid += 1
+        self._index[spec.name] = len(self._refs)
+        self._by_domid[ref.domid] = len(self._refs)
+        self._specs.append(spec)
+        self._refs.append(ref)
+
+        def grow(arr: np.ndarray, value: float) -> np.ndarray:
+            return np.append(arr, np.asarray([value], dtype=arr.dtype))
+
+        self._vcpus = grow(self._vcpus, spec.vcpus)
+        self._cap = grow(self._cap, cap)
+        self._backlog = grow(self._backlog, 0.0)
+        self._first_valid = grow(self._first_valid, self._k + 1)
+        self._lim_dirty = grow(self._lim_dirty, False)
+        self._lim_acc = grow(self._lim_acc, 0.0)
+        self._lim_since = grow(self._lim_since, 0.0)
+        self._demand_sum = grow(self._demand_sum, 0.0)
+        self._served_sum = grow(self._served_sum, 0.0)
+        self._dropped_sum = grow(self._dropped_sum, 0.0)
+        return ref
+
+    def _delete(self, i: int) -> None:
+        for attr in (
+            "_vcpus", "_cap", "_backlog", "_first_valid", "_lim_dirty", "_lim_acc",
+            "_lim_since", "_demand_sum", "_served_sum", "_dropped_sum",
+        ):  # fmt: skip
+            setattr(self, attr, np.delete(getattr(self, attr), i))
+        del self._specs[i]
+        del self._refs[i]
+        self._index = {ref.name: j for j, ref in enumerate(self._refs)}
+        self._by_domid = {ref.domid: j for j, ref in enumerate(self._refs)}
+
+    def _rebuild(self) -> None:
+        self._table = self._table_for(self._specs, self._noise_cache)
+        live = {_name_key(s.name) for s in self._specs}
+        for key in [k for k in self._noise_cache if k not in live]:
+            del self._noise_cache[key]
+        self._bound = self._table.mean_pct * (BACKLOG_BOUND_S / self.sample_period_s)
+        self._infos = (
+            DomainInfo(DOM0_REF, DOM0_VCPUS),
+            *(DomainInfo(r, int(v)) for r, v in zip(self._refs, self._vcpus, strict=True)),
+        )
+
+    def _advance(self) -> None:
+        """Simulate every period completed by the clock's current time."""
+        if not self._started or self._closed:
+            return
+        elapsed = (float(self.clock.now()) - self._t0) / self.sample_period_s
+        target = math.floor(elapsed + _EPS)
+        if self._k >= target:
+            return
+        # A long batch builds millions of small tuples; the cyclic GC would rescan them
+        # over and over (3-4x the cost) although they cannot form cycles.
+        enabled = gc.isenabled()
+        gc.disable()
+        try:
+            while self._k < target:
+                k0 = self._k
+                k1 = min(target, (k0 // NOISE_BLOCK + 1) * NOISE_BLOCK)
+                self._run(k0, k1)
+                self._k = k1
+        finally:
+            if enabled:
+                gc.enable()
+
+    def _run(self, k0: int, k1: int) -> None:
+        sp = self.sample_period_s
+        m = k1 - k0
+        demand = self._table.demand(k0, k1)
+        limit = self._limits()
+        first_limit = limit
+        if self._lim_dirty.any():
+            end = self._t0 + (k0 + 1) * sp
+            weighted = (self._lim_acc + limit * (end - self._lim_since)) / sp
+            first_limit = np.where(self._lim_dirty, weighted, limit)
+            self._lim_dirty[:] = False
+        offered = np.empty_like(demand)
+        served = np.empty_like(demand)
+        backlog = self._backlog
+        bound = self._bound
+        dropped = np.zeros_like(backlog)
+        for s in range(m):
+            total = demand[s] + backlog
+            offered[s] = total
+            done = np.minimum(total, first_limit if s == 0 else limit)
+            served[s] = done
+            rest = total - done
+            backlog = np.minimum(rest, bound)
+            dropped += rest - backlog
+        self._backlog = backlog
+        self._demand_sum += demand.sum(axis=0) * sp
+        self._served_sum += served.sum(axis=0) * sp
+        self._dropped_sum += dropped * sp
+        rt = response_time_s(offered, limit)
+        if m and first_limit is not limit:
+            rt[0] = response_time_s(offered[0], first_limit)
+        self._emit(k0, served, rt)
+
+    def _emit(self, k0: int, served: np.ndarray, rt: np.ndarray) -> None:
+        refs = self._refs
+        served_rows = served.tolist()
+        rt_rows = rt.tolist()
+        dom0 = ((DOM0_REF, DOM0_USAGE_PCT),)
+        last_invalid = int(self._first_valid.max()) - 1 if len(refs) else -1
+        for s, (srv, r) in enumerate(zip(served_rows, rt_rows, strict=True)):
+            k = k0 + s
+            if k == 0:
+                continue  # the first period after start: no sample for anyone
+            if k > last_invalid:
+                usage = dom0 + tuple(zip(refs, srv, strict=True))
+                times = tuple(zip(refs, r, strict=True))
+            else:
+                ok = np.flatnonzero(self._first_valid <= k).tolist()
+                usage = dom0 + tuple((refs[j], srv[j]) for j in ok)
+                times = tuple((refs[j], r[j]) for j in ok)
+            if len(self._pending) == self._pending.maxlen:
+                self.frames_dropped += 1
+            self._pending.append(
+                Frame(
+                    time_s=self._t0 + (k + 1) * self.sample_period_s,
+                    usage_pct=usage,
+                    response_time_s=times,
+                )
+            )
