@@ -40,6 +40,7 @@ groups: {}
 exclude: []
 
 dry_run: false                # true: compute and export everything, write no cap
+min_cap_change: 1             # skip writes that move a cap by less (percent points)
 on_exit: leave                # leave | restore (caps found at start) | uncap
 log_level: info
 metrics:

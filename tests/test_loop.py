@@ -217,3 +217,18 @@ def test_mimo_group_is_stepped_jointly():
     be.missing.add("db")  # a group with a member missing is not stepped
     before = interval(loop, clock, 1)
     assert before.domains == snap.domains
+
+
+def test_min_cap_change_deadband():
+    cfg = build({"min_cap_change": 5, "controller": {"filter": "last"}}, "t")
+    loop, be, clock = make(cfg)
+    web = be.add("web", 3, 40.0)
+    loop.start()
+    interval(loop, clock, 1)
+    assert be.caps[web] == 50
+    be.usage[web] = 42.0  # 52.5 -> 52: a move of 2 < 5, not written
+    interval(loop, clock, 1)
+    assert be.caps[web] == 50
+    be.usage[web] = 48.0  # 60: written
+    interval(loop, clock, 1)
+    assert be.caps[web] == 60

@@ -103,6 +103,8 @@ class Config:
     groups: tuple[GroupSpec, ...] = ()
     exclude: frozenset[str] = frozenset()
     dry_run: bool = False
+    # Skip writes that move a cap by less than this (percent points); 1 = every change.
+    min_cap_change: int = 1
     metrics: MetricsConfig = field(default_factory=MetricsConfig)
     on_exit: str = "leave"
     log_level: str = "info"
@@ -459,6 +461,8 @@ def build(data: Any, source: str, marks: dict[Path_, tuple[int, int]] | None = N
 
     if "dry_run" in top:
         out["dry_run"] = chk.typed(top["dry_run"], ("dry_run",), "bool")
+    if "min_cap_change" in top:
+        out["min_cap_change"] = _positive(chk, top["min_cap_change"], ("min_cap_change",), "int")
     if "metrics" in top:
         sec = chk.mapping(top["metrics"], ("metrics",), ("listen",))
         if "listen" in sec and chk.typed(sec["listen"], ("metrics", "listen"), "str") is not None:

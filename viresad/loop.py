@@ -195,8 +195,16 @@ class ControlLoop:
             if self._cap_in_force.get(ref) != cap:
                 self.metrics.cap_writes.labels("dry_run").inc()
             return cap
-        if self._cap_in_force.get(ref) == cap:
+        current = self._cap_in_force.get(ref)
+        if current == cap:
             return cap
+        if (
+            current is not None
+            and a_min <= current <= a_max
+            and current <= 100 * info.max_vcpus
+            and abs(cap - current) < self.config.min_cap_change
+        ):
+            return current  # within the deadband: not worth an xl call
         try:
             self.backend.set_cap(ref, cap)
         except BackendError as err:
