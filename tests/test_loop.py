@@ -52,6 +52,9 @@ class ScriptedBackend:
         self.calls.append(("set", domain, cap_pct))
         self.caps[domain] = cap_pct
 
+    def drain_errors(self) -> list[BackendError]:
+        return []
+
     def remove_cap(self, domain: DomainRef) -> None:
         self.calls.append(("remove", domain, 0))
         self.caps[domain] = 0

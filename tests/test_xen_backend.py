@@ -330,3 +330,17 @@ def test_close_is_idempotent_and_stops_the_child(host: Host, make) -> None:
     assert sampler.proc.poll() is not None and not sampler.thread.is_alive()
     backend.close()
     assert backend.poll().frames == ()
+
+
+def test_remove_cap_writes_zero_only_through_remove_cap(host: Host, make) -> None:
+    backend = make()
+    backend.set_cap(WEB_REF, 50)
+    with pytest.raises(ValueError):
+        backend.set_cap(WEB_REF, 0)
+    backend.remove_cap(EVIL_REF)
+    assert host.sched_sets() == [
+        ["xl", "sched-credit2", "-d", "3", "-c", "50"],
+        ["xl", "sched-credit", "-d", "4", "-c", "0"],
+    ]
+    with pytest.raises(ValueError):
+        backend.remove_cap(DOM0)

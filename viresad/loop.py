@@ -91,7 +91,7 @@ class ControlLoop:
             self._backend_error(err)
             poll = None
             ok = False
-        for err in getattr(self.backend, "drain_errors", list)():
+        for err in self.backend.drain_errors():
             self._backend_error(err)
         if poll is not None:
             self._track(poll.domains)

@@ -43,16 +43,23 @@ class Poll:
     frames: tuple[Frame, ...] = ()  # valid frames since the previous poll, oldest first
 
 
-@dataclass(frozen=True)
+@dataclass
 class BackendError(Exception):
-    """A hypervisor tool failed. `operation` and `kind` label the error metric."""
+    """A hypervisor tool failed. `operation` and `kind` label the error metric.
 
-    operation: str  # e.g. "list", "sample", "set_cap", "read_caps"
-    kind: str  # e.g. "exit_status", "timeout", "parse", "not_found", "spawn"
+    kind: spawn, timeout, exit_status, parse, identity (the domain is not certainly the one
+    meant), not_found, unsupported (a scheduler without caps).
+    """
+
+    operation: str  # e.g. "list", "sample", "poll", "set_cap", "read_caps"
+    kind: str
     message: str
     command: tuple[str, ...] = ()
     exit_code: int | None = None
     stderr: str = field(default="", repr=False)
+
+    def __post_init__(self) -> None:
+        super().__init__(self.message)
 
     def __str__(self) -> str:
         where = f" ({' '.join(self.command)})" if self.command else ""
@@ -77,6 +84,9 @@ class Backend(Protocol):
 
     def set_cap(self, domain: DomainRef, cap_pct: int) -> None:
         """Write one cap. Raises BackendError; the caller has validated cap_pct."""
+
+    def drain_errors(self) -> list[BackendError]:
+        """Errors the backend handled itself since the last call (restarts, bad rows)."""
 
     def remove_cap(self, domain: DomainRef) -> None:
         """Remove a domain's cap (Xen cap 0). Only for on_exit: restore/uncap."""

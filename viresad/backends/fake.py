@@ -439,6 +439,10 @@ class FakeBackend:
             self._maybe_fail("set_cap")
             self._write_cap(i, int(cap_pct))
 
+    def drain_errors(self) -> list[BackendError]:
+        """The simulation handles no errors of its own; injected faults are raised."""
+        return []
+
     def remove_cap(self, domain: DomainRef) -> None:
         with self._lock:
             i = self._lookup(domain, "remove_cap")

@@ -263,6 +263,13 @@ class XenBackend:
             return caps
 
     def set_cap(self, domain: DomainRef, cap_pct: int) -> None:
+        self._write_cap(domain, cap_pct, "set_cap")
+
+    def remove_cap(self, domain: DomainRef) -> None:
+        """Cap 0 ("no cap"): only on_exit asks for it, never the control step."""
+        self._write_cap(domain, 0, "remove_cap")
+
+    def _write_cap(self, domain: DomainRef, cap_pct: int, operation: str) -> None:
         if isinstance(cap_pct, bool) or not isinstance(cap_pct, int):
             raise ValueError(f"cap must be an int, got {cap_pct!r}")
         if not isinstance(domain, DomainRef):
@@ -274,7 +281,7 @@ class XenBackend:
             if dom is None or dom.name != domain.name or not self._is_unique(dom):
                 seen = "absent" if dom is None else repr(dom.name)
                 raise BackendError(
-                    "set_cap",
+                    operation,
                     "identity",
                     f"domid {domain.domid} is {seen} in the current mapping, "
                     f"not {domain.name!r}: not writing",
@@ -282,22 +289,23 @@ class XenBackend:
             age = time.monotonic() - self._map_time
             if age > max(self.STALE_MAPPING_S, 10 * self.sample_period_s):
                 raise BackendError(
-                    "set_cap", "identity", f"domain mapping is {age:.0f} s old: not writing"
+                    operation, "identity", f"domain mapping is {age:.0f} s old: not writing"
                 )
             limit = 100 * self._max_vcpus(dom)
-            if not 1 <= cap_pct <= limit:
+            lowest = 0 if operation == "remove_cap" else 1
+            if not lowest <= cap_pct <= limit or (operation == "remove_cap" and cap_pct):
                 raise ValueError(f"cap {cap_pct} outside 1..{limit} for {domain.name!r}")
             sched = self._pools.get(dom.cpupool or "")
             if sched is not None and sched not in _SCHED_COMMANDS:
                 raise BackendError(
-                    "set_cap",
+                    operation,
                     "unsupported",
                     f"cpupool {dom.cpupool!r} runs the {sched!r} scheduler, which has no cap",
                 )
             command = _SCHED_COMMANDS.get(sched or "credit2", "sched-credit2")
             argv = [self._xl, command, "-d", str(dom.domid), "-c", str(cap_pct)]
             try:
-                self._run("set_cap", argv)
+                self._run(operation, argv)
             except BackendError as exc:
                 if exc.kind != "exit_status" or not wrong_scheduler_error(exc.stderr):
                     raise
@@ -307,7 +315,7 @@ class XenBackend:
                 except BackendError as pool_exc:
                     self._record(pool_exc)
                 other = "sched-credit" if command == "sched-credit2" else "sched-credit2"
-                self._run("set_cap", [self._xl, other, "-d", str(dom.domid), "-c", str(cap_pct)])
+                self._run(operation, [self._xl, other, "-d", str(dom.domid), "-c", str(cap_pct)])
 
     def close(self) -> None:
         with self._lock:
