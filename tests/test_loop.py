@@ -235,3 +235,34 @@ def test_min_cap_change_deadband():
     be.usage[web] = 48.0  # 60: written
     interval(loop, clock, 1)
     assert be.caps[web] == 60
+
+
+def test_hanging_tool_defers_writes_and_raises_first():
+    loop, be, clock = make()
+    refs = [be.add(f"g{i}", i + 1, 40.0 + i) for i in range(5)]
+    loop.start()
+    timeouts = []
+
+    def hanging(domain, cap_pct):
+        timeouts.append(domain)
+        raise BackendError("set_cap", "timeout", "xl timed out", ("xl",))
+
+    be.set_cap = hanging
+    interval(loop, clock, 1)
+    assert len(timeouts) == 1  # after one timeout the rest of the interval is deferred
+    assert (
+        loop.metrics.registry.get_sample_value("viresad_cap_writes_total", {"result": "deferred"})
+        == 4
+    )
+    del be.set_cap  # the tool recovers: everything is written in the next interval
+    interval(loop, clock, 1)
+    assert all(be.caps[r] > 0 for r in refs)
+
+
+def test_largest_rise_is_written_first():
+    loop, be, clock = make(build({"controller": {"filter": "last"}}, "t"))
+    low = be.add("low", 1, 20.0, cap=30)
+    high = be.add("high", 2, 70.0, cap=30)
+    loop.start()
+    interval(loop, clock, 1)
+    assert [ref for _, ref, _ in be.calls] == [high, low]

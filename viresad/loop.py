@@ -50,7 +50,7 @@ class ControlLoop:
         self.initial_caps: dict[DomainRef, int] = {}
         self._status: dict[str, DomainStatus] = {}
         self._error_logged_at: dict[tuple[str, str], float] = {}
-        self._polled_ok = False
+        self._stop = threading.Event()  # set by run()'s caller; ends a long write phase
 
     # --- lifecycle ---------------------------------------------------------------------
 
@@ -107,7 +107,6 @@ class ControlLoop:
                         self._rt_sum[ref.name] = self._rt_sum.get(ref.name, 0.0) + rt
                         self._rt_count[ref.name] = self._rt_count.get(ref.name, 0) + 1
             self.metrics.samples.inc(n)
-            self._polled_ok = True
         self.metrics.subsystem("poll", ok, time.perf_counter() - t0)
 
     def _is_current(self, ref: DomainRef) -> bool:
@@ -150,22 +149,35 @@ class ControlLoop:
         step = self._bank.step(names, usage) if names else None
         caps_ok = True
         if step is not None:
+            pending: list[tuple[float, DomainInfo, int]] = []
             for i, name in enumerate(step.names):
                 info = self._identity[name]
                 params = self.config.effective_params(name)
-                limit = 100 * info.max_vcpus
-                cap = min(to_cap(float(step.allocation[i]), params.a_min, params.a_max), limit)
-                cap_shown = self._apply_cap(info, cap, params.a_min, params.a_max)
-                if cap_shown is None:  # not written: the previous cap stays in force
+                cap = min(
+                    to_cap(float(step.allocation[i]), params.a_min, params.a_max),
+                    100 * info.max_vcpus,
+                )
+                problem = cap_problem(cap, params.a_min, params.a_max, info.max_vcpus)
+                if problem is not None:
                     caps_ok = False
-                    cap_shown = self._cap_in_force.get(info.ref, 0)
+                    self.metrics.cap_writes.labels("refused").inc()
+                    self._rate_limited("set_cap", "refused", f"{name}: not written: {problem}")
+                elif self._needs_write(info, cap, params.a_min, params.a_max):
+                    current = self._cap_in_force.get(info.ref)
+                    rise = float("inf") if current is None else cap - current
+                    pending.append((rise, info, cap))
+            caps_ok &= self._write_caps(pending)
+            for i, name in enumerate(step.names):
+                info = self._identity[name]
                 rt = None
                 if self._rt_count.get(name):
                     rt = self._rt_sum[name] / self._rt_count[name]
                 self._status[name] = DomainStatus(
-                    name=name, domid=info.ref.domid, filter=params.filter,
+                    name=name, domid=info.ref.domid,
+                    filter=self.config.effective_params(name).filter,
                     usage_pct=float(step.usage[i]), prediction_pct=float(step.prediction[i]),
-                    cap_pct=cap_shown, gain=float(step.gain[i]), response_time_s=rt,
+                    cap_pct=self._cap_in_force.get(info.ref, 0), gain=float(step.gain[i]),
+                    response_time_s=rt,
                 )  # fmt: skip
         for acc in (self._sum, self._count, self._rt_sum, self._rt_count):
             acc.clear()
@@ -183,38 +195,50 @@ class ControlLoop:
         self._log_interval(snapshot, len(names), duration)
         return snapshot
 
-    def _apply_cap(self, info: DomainInfo, cap: int, a_min: float, a_max: float) -> int | None:
-        """Validate and write one cap if it changed; returns the cap now in force (None: failed)."""
-        ref = info.ref
-        problem = cap_problem(cap, a_min, a_max, info.max_vcpus)
-        if problem is not None:
-            self.metrics.cap_writes.labels("refused").inc()
-            self._rate_limited("set_cap", "refused", f"{ref.name}: not written: {problem}")
-            return None
-        if self.config.dry_run:
-            if self._cap_in_force.get(ref) != cap:
-                self.metrics.cap_writes.labels("dry_run").inc()
-            return cap
-        current = self._cap_in_force.get(ref)
+    def _needs_write(self, info: DomainInfo, cap: int, a_min: float, a_max: float) -> bool:
+        """A cap is written when it changed by at least min_cap_change, or when the cap in
+        force is unknown or outside the bounds (uncapped, or set by someone else)."""
+        current = self._cap_in_force.get(info.ref)
         if current == cap:
-            return cap
-        if (
-            current is not None
-            and a_min <= current <= a_max
-            and current <= 100 * info.max_vcpus
-            and abs(cap - current) < self.config.min_cap_change
-        ):
-            return current  # within the deadband: not worth an xl call
-        try:
-            self.backend.set_cap(ref, cap)
-        except BackendError as err:
-            self.metrics.cap_writes.labels("error").inc()
-            self._backend_error(err)
-            return None
-        self.metrics.cap_writes.labels("ok").inc()
-        self._cap_in_force[ref] = cap
-        self._written.add(ref)
-        return cap
+            return False
+        in_bounds = current is not None and a_min <= current <= a_max
+        in_bounds = in_bounds and current <= 100 * info.max_vcpus
+        return not in_bounds or abs(cap - current) >= self.config.min_cap_change
+
+    def _write_caps(self, pending: list[tuple[float, DomainInfo, int]]) -> bool:
+        """Write caps, largest rise first, within a time budget of half an interval.
+
+        What does not fit (a slow or hanging xl) is deferred: those domains keep the cap in
+        force and are reconsidered next interval. After a timeout the rest of this interval's
+        writes are deferred too, so a hanging tool cannot stall the loop. Returns success.
+        """
+        pending.sort(key=lambda item: -item[0])
+        budget_end = time.monotonic() + 0.5 * self.config.interval
+        ok = True
+        for done, (_, info, cap) in enumerate(pending):
+            if self._stop.is_set() or time.monotonic() > budget_end:
+                deferred = len(pending) - done
+                self.metrics.cap_writes.labels("deferred").inc(deferred)
+                self._rate_limited("set_cap", "deferred", f"{deferred} cap write(s) deferred "
+                                   "to the next interval (time budget exhausted)")  # fmt: skip
+                return False
+            if self.config.dry_run:
+                self.metrics.cap_writes.labels("dry_run").inc()
+                self._cap_in_force[info.ref] = cap  # what would be in force
+                continue
+            try:
+                self.backend.set_cap(info.ref, cap)
+            except BackendError as err:
+                ok = False
+                self.metrics.cap_writes.labels("error").inc()
+                self._backend_error(err)
+                if err.kind == "timeout":
+                    budget_end = 0.0  # defer the rest: the tool is hanging
+                continue
+            self.metrics.cap_writes.labels("ok").inc()
+            self._cap_in_force[info.ref] = cap
+            self._written.add(info.ref)
+        return ok
 
     # --- timed loop --------------------------------------------------------------------
 
@@ -224,6 +248,7 @@ class ControlLoop:
         on_interval: Callable[[Snapshot], None] | None = None,
         max_intervals: int | None = None,
     ) -> None:
+        self._stop = stop
         period = self.config.sample_period
         per_interval = self.config.samples_per_interval
         deadline = self.clock.now()
