@@ -266,3 +266,46 @@ def test_largest_rise_is_written_first():
     loop.start()
     interval(loop, clock, 1)
     assert [ref for _, ref, _ in be.calls] == [high, low]
+
+
+def test_migrating_domains_are_not_capped():
+    loop, be, clock = make()
+    be.add("web--incoming", 4, 40.0)
+    be.add("web--migratedaway", 3, 40.0)
+    loop.start()
+    interval(loop, clock, 2)
+    assert be.calls == []
+
+
+def test_backend_refusal_and_internal_errors_do_not_stop_the_loop():
+    loop, be, clock = make()
+    web = be.add("web", 3, 40.0)
+    loop.start()
+
+    def refuse(domain, cap_pct):
+        raise ValueError("refusing")
+
+    be.set_cap = refuse
+    interval(loop, clock, 1)
+    m = loop.metrics.registry
+    assert m.get_sample_value("viresad_cap_writes_total", {"result": "refused"}) == 1
+    del be.set_cap
+    polls = {"n": 0}
+    real_poll = be.poll
+
+    def broken_poll():
+        polls["n"] += 1
+        if polls["n"] <= 3:
+            raise RuntimeError("a bug")
+        return real_poll()
+
+    be.poll = broken_poll
+    stop = threading.Event()
+    loop.run(stop, max_intervals=loop.interval_index + 2)
+    assert (
+        m.get_sample_value(
+            "viresad_backend_errors_total", {"operation": "loop", "kind": "internal"}
+        )
+        == 3
+    )
+    assert be.caps[web] == 50

@@ -27,6 +27,9 @@ log = logging.getLogger("viresad.loop")
 
 DOM0_ID = 0
 ERROR_LOG_EVERY_S = 60.0
+# xl names a domain being received `NAME--incoming` (renamed to NAME when done) and the
+# sender `NAME--migratedaway`: neither is a stable identity to cap.
+MIGRATION_SUFFIXES = ("--incoming", "--migratedaway")
 DETAIL_DOMAINS = 4  # up to this many domains, the interval log line lists each one
 # Changing these needs a restart; a reload keeps the running values.
 RESTART_KEYS = ("backend", "xen", "fake", "sample_period", "interval", "metrics")
@@ -79,7 +82,12 @@ class ControlLoop:
     # --- sampling ----------------------------------------------------------------------
 
     def _controllable(self, name: str, domid: int) -> bool:
-        return domid != DOM0_ID and name not in self.config.exclude
+        """Domain-0, excluded domains and domains mid-migration are never controlled."""
+        return (
+            domid != DOM0_ID
+            and name not in self.config.exclude
+            and not name.endswith(MIGRATION_SUFFIXES)
+        )
 
     def tick(self) -> None:
         """Poll the backend once and add its samples to the running interval."""
@@ -179,8 +187,7 @@ class ControlLoop:
                     cap_pct=self._cap_in_force.get(info.ref, 0), gain=float(step.gain[i]),
                     response_time_s=rt,
                 )  # fmt: skip
-        for acc in (self._sum, self._count, self._rt_sum, self._rt_count):
-            acc.clear()
+        self._clear_interval()
         snapshot = Snapshot(
             self.interval_index, self.clock.now(),
             tuple(self._status[n] for n in sorted(self._status)),
@@ -194,6 +201,10 @@ class ControlLoop:
         self.metrics.last_control.set(time.time())
         self._log_interval(snapshot, len(names), duration)
         return snapshot
+
+    def _clear_interval(self) -> None:
+        for acc in (self._sum, self._count, self._rt_sum, self._rt_count):
+            acc.clear()
 
     def _needs_write(self, info: DomainInfo, cap: int, a_min: float, a_max: float) -> bool:
         """A cap is written when it changed by at least min_cap_change, or when the cap in
@@ -228,6 +239,11 @@ class ControlLoop:
                 continue
             try:
                 self.backend.set_cap(info.ref, cap)
+            except ValueError as err:  # the backend's own last-line check refused it
+                ok = False
+                self.metrics.cap_writes.labels("refused").inc()
+                self._rate_limited("set_cap", "refused", f"{info.ref.name}: {err}")
+                continue
             except BackendError as err:
                 ok = False
                 self.metrics.cap_writes.labels("error").inc()
@@ -258,14 +274,20 @@ class ControlLoop:
             self.clock.sleep_until(deadline, stop)
             if stop.is_set():
                 break
-            self.tick()
-            ticks += 1
-            if ticks % per_interval == 0:
-                snapshot = self.control_step()
-                if on_interval is not None:
-                    on_interval(snapshot)
-                if max_intervals is not None and self.interval_index >= max_intervals:
-                    break
+            try:
+                self.tick()
+                ticks += 1
+                if ticks % per_interval == 0:
+                    snapshot = self.control_step()
+                    if on_interval is not None:
+                        on_interval(snapshot)
+                    if max_intervals is not None and self.interval_index >= max_intervals:
+                        break
+            except Exception as exc:  # a bug must not take every guest's caps down with it
+                self.metrics.backend_errors.labels("loop", "internal").inc()
+                if self._rate_limited("loop", "internal", f"internal error: {exc!r}"):
+                    log.exception("internal error in the control loop (continuing)")
+                self._clear_interval()
             late = self.clock.now() - deadline
             if late > period:
                 missed = int(late // period)
@@ -304,13 +326,16 @@ class ControlLoop:
         self.metrics.backend_errors.labels(err.operation, err.kind).inc()
         self._rate_limited(err.operation, err.kind, str(err))
 
-    def _rate_limited(self, operation: str, kind: str, message: str) -> None:
+    def _rate_limited(self, operation: str, kind: str, message: str) -> bool:
+        """Log once per operation and kind per minute; True when this one was logged."""
         now = time.monotonic()
         key = (operation, kind)
         last = self._error_logged_at.get(key)
         if last is None or now - last >= ERROR_LOG_EVERY_S:
             self._error_logged_at[key] = now
             log.error("%s", message)
+            return True
+        return False
 
     def _log_interval(self, snap: Snapshot, stepped: int, duration_s: float) -> None:
         if not log.isEnabledFor(logging.INFO):
