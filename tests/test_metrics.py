@@ -21,6 +21,7 @@ def render() -> str:
                 DomainStatus("db", 4, "mcckf", 20.0, 21.5, 27, 0.8, None),
                 DomainStatus("web", 3, "hinf", 40.0, 41.0, 51, 1.25, 0.25),
             ),
+            stepped=2,
         )
     )  # fmt: skip
     m.samples.inc(10)

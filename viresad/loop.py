@@ -191,6 +191,7 @@ class ControlLoop:
         snapshot = Snapshot(
             self.interval_index, self.clock.now(),
             tuple(self._status[n] for n in sorted(self._status)),
+            stepped=0 if step is None else len(step.names),
         )  # fmt: skip
         self.metrics.publish(snapshot)
         duration = time.perf_counter() - t0

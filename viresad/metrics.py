@@ -44,7 +44,8 @@ class DomainStatus:
 class Snapshot:
     interval: int
     time_s: float
-    domains: tuple[DomainStatus, ...] = ()
+    domains: tuple[DomainStatus, ...] = ()  # every controlled domain, last known values
+    stepped: int = 0  # domains whose filter consumed a measurement in this interval
 
 
 class _SnapshotCollector(Collector):
@@ -103,6 +104,11 @@ class _SnapshotCollector(Collector):
             "viresad_domains", "Domains under control in the last interval.",
             value=len(snap.domains),
         )  # fmt: skip
+        yield GaugeMetricFamily(
+            "viresad_domains_stepped",
+            "Domains with a measurement (filter stepped) in the last interval.",
+            value=snap.stepped,
+        )
 
 
 class _ProcessCollector(Collector):
