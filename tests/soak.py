@@ -7,9 +7,10 @@ whose figures the README records). Time is a ManualClock: nothing here sleeps.
 from __future__ import annotations
 
 import random
-import resource
 from collections import Counter
 from dataclasses import dataclass, field
+
+import psutil
 
 from viresad.backends.base import DomainRef
 from viresad.backends.fake import FakeBackend
@@ -155,7 +156,7 @@ def run_soak(
             if d.name in config.exclude or d.domid == 0:
                 report.violations.append(f"interval {k}: {d.name} reported as controlled")
         if k % max(1, intervals // 20) == 0:
-            report.rss_mb.append(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
+            report.rss_mb.append(psutil.Process().memory_info().rss / 2**20)
     loop.on_exit()
     backend.close()
     return report
