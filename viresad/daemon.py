@@ -66,16 +66,18 @@ def make_backend(config: Config) -> tuple[Backend, Clock]:
 def run_daemon(config: Config, config_path: str) -> int:
     setup_logging(config.log_level)
     notifier = Notifier()
-    stop = threading.Event()
+    wake = threading.Event()  # ends loop.run(): for a stop or a reload
+    terminate = threading.Event()  # a stop always wins over a pending reload
     reload_requested = threading.Event()
 
     def on_stop(signum: int, _frame: object) -> None:
         log.info("received %s: stopping", signal.Signals(signum).name)
-        stop.set()
+        terminate.set()
+        wake.set()
 
     def on_hup(_signum: int, _frame: object) -> None:
         reload_requested.set()
-        stop.set()  # wake the loop; it is restarted below with the new config
+        wake.set()
 
     signal.signal(signal.SIGTERM, on_stop)
     signal.signal(signal.SIGINT, on_stop)
@@ -102,15 +104,18 @@ def run_daemon(config: Config, config_path: str) -> int:
             notifier.watchdog()
             notifier.status(f"interval {snap.interval}: {len(snap.domains)} domains")
 
-        while True:
-            loop.run(stop, on_interval)
-            if not reload_requested.is_set():
+        while not terminate.is_set():
+            loop.run(wake, on_interval)
+            wake.clear()
+            if terminate.is_set():
                 break
-            reload_requested.clear()
-            stop.clear()
-            notifier.reloading()
-            _reload(loop, config_path, metrics)
-            notifier.ready("reloaded")
+            if reload_requested.is_set():
+                reload_requested.clear()
+                notifier.reloading()
+                _reload(loop, config_path, metrics)
+                notifier.ready("reloaded")
+            if terminate.is_set() or reload_requested.is_set():
+                wake.set()  # a signal arrived while reloading: handle it next round
         notifier.stopping()
         loop.on_exit()
     finally:
