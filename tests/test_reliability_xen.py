@@ -5,7 +5,7 @@ import re
 from datetime import datetime
 
 import pytest
-from xen_faults import INTERVAL_S, run_faults
+from xen_faults import INTERVAL_S, LONG, run_faults
 
 
 @pytest.fixture(scope="module")
@@ -16,6 +16,8 @@ def fault_run(tmp_path_factory):
 def test_daemon_survives_every_fault(fault_run):
     assert [c.label for c in fault_run.cases if not c.alive] == []
     assert fault_run.exit_code == 0
+    # the 72-character name with `;` is controlled like any other
+    assert f'viresad_domain_cap_cpus{{domain="{LONG}"}} 0.31' in fault_run.metrics_text
 
 
 def test_control_resumes_within_one_interval_after_the_fault_clears(fault_run):

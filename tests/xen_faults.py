@@ -27,6 +27,7 @@ INTERVAL_S = 2
 MIN_CAP_CHANGE = 3
 WEB = "web 1"
 EVIL = "evil $(touch PWNED); 'q' \"x\" ĸ"
+LONG = "db;rm -rf ~;" + "x" * 60  # 72 characters
 NO_XEN = mockxen.NO_XEN_STDERR
 SET = ["-c"]
 
@@ -63,7 +64,11 @@ CASES: list[tuple[str, dict]] = [
     ("xentop: garbage row", {"xentop": {"garbage_row": True}}),
     ("xentop: duplicated rows", {"xentop": {"duplicate_rows": True}}),
     ("xentop: row for a domain xl does not know", {"xentop": {"unknown_domain": "ghost"}}),
-    ("scheduler: pool switched credit2 -> credit", {"__switch_sched__": {}}),
+    ("scheduler: pool switched credit2 -> credit", {"__sched__": {"Pool-0": "credit"}}),
+    (
+        "scheduler: pools switched to credit2",
+        {"__sched__": {"Pool-0": "credit2", "old": "credit2"}},
+    ),
 ]
 
 
@@ -95,6 +100,7 @@ def _state(tmp: Path) -> dict:
             {"name": WEB, "domid": 3, "vcpus": 1, "demand_pct": 40, "cpu_seconds": 10},
             {"name": EVIL, "domid": 4, "vcpus": 1, "demand_pct": 20, "pool": "old"},
             {"name": "backup", "domid": 5, "vcpus": 1, "demand_pct": 50},
+            {"name": LONG, "domid": 6, "vcpus": 2, "demand_pct": 25},
             {"name": None, "domid": 9, "demand_pct": 5},
         ],
     }
@@ -138,8 +144,9 @@ def run_faults(tmp: Path, fault_s: float = 4.0, recover_timeout_s: float = 20.0)
             level = levels[i % len(levels)]
             want = to_cap(level / 0.8, 20, 100)
             web["demand_pct"] = level
-            if "__switch_sched__" in faults:
-                state["pools"]["Pool-0"]["sched"] = "credit"
+            if "__sched__" in faults:  # the scheduler changes under the daemon's feet
+                for pool, sched in faults["__sched__"].items():
+                    state["pools"][pool]["sched"] = sched
                 state.pop("faults", None)
             else:
                 state["faults"] = faults
@@ -186,7 +193,7 @@ def _wait(predicate, timeout_s: float, what: str = "") -> bool:
 def _check_calls(calls_log: str) -> list[str]:
     """Invariants over every cap call the daemon made."""
     bad = []
-    allowed = {3, 4}  # web 1 and the evil name; never 0 (Domain-0), 5 (excluded), 9 (null)
+    allowed = {3, 4, 6}  # never 0 (Domain-0), 5 (excluded) or 9 (no name)
     for argv in mockxen.sched_set_calls(calls_log):
         shape = (
             len(argv) == 6 and argv[1] in ("sched-credit", "sched-credit2")
