@@ -309,3 +309,28 @@ def test_backend_refusal_and_internal_errors_do_not_stop_the_loop():
         == 3
     )
     assert be.caps[web] == 50
+
+
+def test_an_interval_longer_than_the_interval_is_counted_not_skipped_silently(caplog):
+    loop, be, clock = make()
+    be.add("web", 3, 40.0)
+    loop.start()
+    real_poll = be.poll
+    calls = {"n": 0}
+
+    def slow_poll():
+        calls["n"] += 1
+        if calls["n"] == 7:
+            clock.advance(12.0)  # this poll took 12 s: more than two intervals
+        return real_poll()
+
+    be.poll = slow_poll
+    seen = []
+    with caplog.at_level("WARNING", logger="viresad.loop"):
+        loop.run(threading.Event(), seen.append, max_intervals=6)
+    late = loop.metrics.registry.get_sample_value("viresad_late_ticks_total")
+    assert late == 12  # every missed 1-s deadline is counted
+    assert any("late" in r.message for r in caplog.records)
+    assert [s.interval for s in seen] == [1, 2, 3, 4, 5, 6]
+    # back on the original grid: deadlines stay whole seconds from the start
+    assert clock.now() == pytest.approx(round(clock.now()))
