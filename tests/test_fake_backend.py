@@ -286,13 +286,13 @@ def test_set_cap_refusals_and_record():
     with pytest.raises(BackendError) as err:
         backend.set_cap(DomainRef("b", a.domid), 50)
     assert err.value.kind == "identity"
-    assert backend.cap_writes == []
+    assert list(backend.cap_writes) == []
     clock.advance(2.5)
     backend.set_cap(a, 200)
     backend.set_cap(b, np.int64(20))  # type: ignore[arg-type]
     backend.set_cap(b, 20)
     backend.remove_cap(a)
-    assert backend.cap_writes == [(2.5, a, 200), (2.5, b, 20), (2.5, b, 20), (2.5, a, 0)]
+    assert list(backend.cap_writes) == [(2.5, a, 200), (2.5, b, 20), (2.5, b, 20), (2.5, a, 0)]
     assert backend.read_caps() == {DOM0_REF: 0, a: 0, b: 20}
     with pytest.raises(ValueError):
         backend.remove_cap(DOM0_REF)

@@ -341,13 +341,15 @@ class FakeBackend:
 
     Besides the Backend protocol: `add_domain`, `remove_domain`, `reboot_domain`,
     `inject_fault`/`clear_faults`, `true_demand_pct`, `domain_stats`, `domain_ref`, and
-    `cap_writes` (every successful cap write as (virtual time, domain, cap); 0 = removed).
+    `cap_writes` (the last `CAP_WRITES_KEPT` successful cap writes as (virtual time, domain,
+    cap); 0 = removed).
     """
 
     name = "fake"
     # Frames kept for the next poll (a virtual day at 1 s); older ones are dropped and
     # counted in `frames_dropped`.
     MAX_QUEUED_FRAMES = 86_400
+    CAP_WRITES_KEPT = 100_000
 
     def __init__(self, config: FakeConfig, clock: Clock, sample_period_s: float = 1.0) -> None:
         sp = float(sample_period_s)
@@ -358,7 +360,8 @@ class FakeBackend:
         self.config = config
         self.clock = clock
         self.sample_period_s = sp
-        self.cap_writes: list[tuple[float, DomainRef, int]] = []
+        # Bounded: the demo may run for weeks; tests look at the recent writes only.
+        self.cap_writes: deque[tuple[float, DomainRef, int]] = deque(maxlen=self.CAP_WRITES_KEPT)
         self.frames_dropped = 0
         self._lock = threading.RLock()
         seed = int(config.seed)
