@@ -334,3 +334,26 @@ def test_an_interval_longer_than_the_interval_is_counted_not_skipped_silently(ca
     assert [s.interval for s in seen] == [1, 2, 3, 4, 5, 6]
     # back on the original grid: deadlines stay whole seconds from the start
     assert clock.now() == pytest.approx(round(clock.now()))
+
+
+def test_backend_that_cannot_start_is_retried_not_fatal():
+    loop, be, clock = make()
+    web = be.add("web", 3, 40.0)
+    attempts = {"n": 0}
+
+    def failing_start():
+        attempts["n"] += 1
+        if attempts["n"] < 4:
+            raise BackendError("list", "exit_status", "cannot init xl context", ("xl",), 1)
+
+    be.start = failing_start
+    assert loop.start() is False
+    interval(loop, clock, 3)
+    assert attempts["n"] == 4
+    assert be.caps[web] == 50
+    assert (
+        loop.metrics.registry.get_sample_value(
+            "viresad_backend_errors_total", {"operation": "list", "kind": "exit_status"}
+        )
+        == 3
+    )

@@ -91,3 +91,20 @@ def test_daemon_writes_nothing_but_caps(tmp_path):
     assert proc.wait(10) == 0
     assert list(work.iterdir()) == []
     assert (cfg.read_bytes(), cfg.stat().st_mtime_ns) == before
+
+
+def test_missing_xen_tools_do_not_crash_the_daemon(tmp_path):
+    cfg = tmp_path / "host.yaml"
+    cfg.write_text(
+        f"backend: xen\nxen: {{xl: {tmp_path / 'no-xl'}, xentop: {tmp_path / 'no-xentop'}}}\n"
+        "metrics: {listen: '127.0.0.1:0'}\n"
+    )
+    d = DaemonProcess(cfg)
+    try:
+        d.wait_metrics_port()
+        d.wait_for(r"ERROR list/spawn")
+        time.sleep(2.5)
+        assert d.proc.poll() is None
+        assert 'viresad_backend_errors_total{kind="spawn",operation="list"}' in d.metrics()
+    finally:
+        assert d.stop() == 0

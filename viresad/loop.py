@@ -54,16 +54,25 @@ class ControlLoop:
         self._status: dict[str, DomainStatus] = {}
         self._error_logged_at: dict[tuple[str, str], float] = {}
         self._stop = threading.Event()  # set by run()'s caller; ends a long write phase
+        self._started = False
 
     # --- lifecycle ---------------------------------------------------------------------
 
-    def start(self) -> None:
-        self.backend.start()
+    def start(self) -> bool:
+        """Start the backend and read the caps found (for on_exit: restore). A tool that
+        fails here (Xen not up yet) is counted and retried at every tick, not fatal."""
+        try:
+            self.backend.start()
+        except BackendError as err:
+            self._backend_error(err)
+            return False
+        self._started = True
         try:
             self.initial_caps = dict(self.backend.read_caps())
             self._cap_in_force.update(self.initial_caps)
         except BackendError as err:
             self._backend_error(err)
+        return True
 
     def apply_config(self, new: Config) -> None:
         """Take a reloaded config. Filters restart (they re-converge within a few intervals);
@@ -92,6 +101,9 @@ class ControlLoop:
     def tick(self) -> None:
         """Poll the backend once and add its samples to the running interval."""
         t0 = time.perf_counter()
+        if not self._started and not self.start():
+            self.metrics.subsystem("poll", False, time.perf_counter() - t0)
+            return
         ok = True
         try:
             poll = self.backend.poll()
