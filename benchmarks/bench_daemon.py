@@ -10,7 +10,6 @@ daemon): at 1,000 domains under 2 % of one core and under 150 MB RSS.
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import os
 import subprocess
 import sys
@@ -21,9 +20,8 @@ from pathlib import Path
 import psutil
 
 MOCK_DIR = Path(__file__).resolve().parent.parent / "tests" / "mock_xen"
-spec = importlib.util.spec_from_file_location("mockxen", MOCK_DIR / "mockxen.py")
-mockxen = importlib.util.module_from_spec(spec)
-spec.loader.exec_module(mockxen)
+sys.path.insert(0, str(MOCK_DIR.parent))
+from mock_xen import mockxen  # noqa: E402
 
 
 def run(n: int, warmup_s: float, measure_s: float) -> tuple[float, float, float, int]:

@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
-import importlib.util
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
+from mock_xen import mockxen
 
 from viresad.backends.base import Backend, BackendError, DomainRef, Frame
 from viresad.backends.xen import XenBackend
@@ -21,17 +21,6 @@ WEB = "web 1"
 DOM0 = DomainRef("Domain-0", 0)
 WEB_REF = DomainRef(WEB, 3)
 EVIL_REF = DomainRef(EVIL, 4)
-
-
-def _load_mockxen():
-    spec = importlib.util.spec_from_file_location("mockxen", MOCK_DIR / "mockxen.py")
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-mockxen = _load_mockxen()
 
 
 class Host:

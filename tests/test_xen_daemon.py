@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 import re
 import signal
 import time
@@ -11,11 +10,9 @@ from pathlib import Path
 import psutil
 import pytest
 from daemon_proc import DaemonProcess
+from mock_xen import mockxen
 
 MOCK_DIR = Path(__file__).resolve().parent / "mock_xen"
-_spec = importlib.util.spec_from_file_location("mockxen", MOCK_DIR / "mockxen.py")
-mockxen = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(mockxen)
 
 WEB = "web 1"  # a name with a space
 EVIL = "evil $(touch PWNED); 'q'"

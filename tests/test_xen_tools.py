@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import contextlib
-import importlib.util
 import json
 import os
 import re
@@ -15,6 +14,7 @@ from pathlib import Path
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from mock_xen import mockxen
 
 from viresad.backends.xen_tools import (
     NULL_NAME,
@@ -37,17 +37,6 @@ LONG = "a-very-long-domain-name-that-is-more-than-sixty-characters-long-x"
 EVIL = "evil$(reboot);rm -rf /"
 QUOTED = 'it\'s "quoted"'
 UNICODE = "домен-ü"
-
-
-def _load_mockxen():
-    spec = importlib.util.spec_from_file_location("mockxen", MOCK_DIR / "mockxen.py")
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-mockxen = _load_mockxen()
 
 
 # ------------------------------------------------------------------ capture fixtures

@@ -8,20 +8,17 @@ checked against the invariants.
 
 from __future__ import annotations
 
-import importlib.util
 import re
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from daemon_proc import DaemonProcess
+from mock_xen import mockxen
 
 from viresad.allocation import to_cap
 
 MOCK_DIR = Path(__file__).resolve().parent / "mock_xen"
-_spec = importlib.util.spec_from_file_location("mockxen", MOCK_DIR / "mockxen.py")
-mockxen = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(mockxen)
 
 INTERVAL_S = 2
 MIN_CAP_CHANGE = 3
