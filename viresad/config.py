@@ -20,7 +20,7 @@ import yaml
 from viresad.bank import GroupSpec
 from viresad.params import FilterParams
 
-BACKENDS = ("xen", "fake")
+BACKENDS = ("xen", "fake", "cgroup")
 ON_EXIT = ("leave", "restore", "uncap")
 LOG_LEVELS = ("debug", "info", "warning", "error")
 DEMAND_MODELS = ("constant", "step", "sine", "trace", "wl1", "wl2")
@@ -41,6 +41,15 @@ class XenConfig:
     xl: str = "/usr/sbin/xl"
     xentop: str = "/usr/sbin/xentop"
     timeout_s: float = 5.0  # per xl call
+
+
+@dataclass(frozen=True)
+class CgroupConfig:
+    """Each configured cgroup is a "domain" (KVM guests under machine.slice, containers)."""
+
+    root: str = "/sys/fs/cgroup"  # where cgroups are mounted; v1 or v2 is detected there
+    period_us: int = 100_000  # CFS period used when writing a quota
+    domains: tuple[tuple[str, str], ...] = ()  # (domain name, cgroup path under the root)
 
 
 @dataclass(frozen=True)
@@ -96,6 +105,7 @@ class Config:
     backend: str = "fake"
     xen: XenConfig = field(default_factory=XenConfig)
     fake: FakeConfig = field(default_factory=FakeConfig)
+    cgroup: CgroupConfig = field(default_factory=CgroupConfig)
     sample_period: float = 1.0  # seconds between samples
     interval: float = 5.0  # seconds per control interval
     controller: FilterParams = field(default_factory=FilterParams)
@@ -333,6 +343,30 @@ def _fake(chk: _Check, raw: Any, path: Path_) -> FakeConfig:
     return FakeConfig(**out)
 
 
+def _cgroup(chk: _Check, raw: Any, path: Path_) -> CgroupConfig:
+    sec = chk.mapping(raw, path, ("root", "period_us", "domains"))
+    vals = chk.dataclass_fields(CgroupConfig, sec, path, skip=("domains",))
+    if "root" in vals and not Path(vals["root"]).is_absolute():
+        chk.err((*path, "root"), f"must be an absolute path, got {vals['root']!r}")
+    if not 1000 <= vals.get("period_us", 100_000) <= 1_000_000:
+        chk.err((*path, "period_us"), "must be in [1000, 1000000] (the kernel's CFS range)")
+    domains: list[tuple[str, str]] = []
+    if "domains" in sec:
+        dpath = (*path, "domains")
+        raw_d = sec["domains"]
+        doms = chk.mapping(raw_d, dpath, tuple(raw_d) if isinstance(raw_d, dict) else ())
+        for name, rel in doms.items():
+            p = (*dpath, name)
+            if chk.typed(rel, p, "str") is None:
+                continue
+            parts = Path(rel).parts
+            if not rel or Path(rel).is_absolute() or ".." in parts:
+                chk.err(p, f"must be a cgroup path relative to the root, got {rel!r}")
+                continue
+            domains.append((name, rel))
+    return CgroupConfig(domains=tuple(domains), **vals)
+
+
 _DEMAND_KEYS = {
     "constant": ("pct",),
     "step": ("pct", "step_pct", "at_s"),
@@ -392,6 +426,8 @@ def build(data: Any, source: str, marks: dict[Path_, tuple[int, int]] | None = N
         out["xen"] = XenConfig(**vals)
     if "fake" in top:
         out["fake"] = _fake(chk, top["fake"], ("fake",))
+    if "cgroup" in top:
+        out["cgroup"] = _cgroup(chk, top["cgroup"], ("cgroup",))
     for key in ("sample_period", "interval"):
         if key in top:
             out[key] = _positive(chk, top[key], (key,))
