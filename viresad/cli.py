@@ -84,6 +84,27 @@ def _parser() -> argparse.ArgumentParser:
     )
     rp.add_argument("--out", metavar="OUT.csv", help="write every interval's prediction/allocation")
     rp.add_argument("--format", choices=("text", "json"), default="text")
+
+    ex = sub.add_parser(
+        "experiment", allow_abbrev=False,
+        help="the paper's closed-loop comparison of controllers (simulated host)",
+    )  # fmt: skip
+    ex.add_argument("--workload", choices=("wl1", "wl2"), default="wl1")
+    ex.add_argument(
+        "--filters",
+        default="kalman,hinf,mcckf,last,static",
+        help="comma-separated: kalman, hinf, mcckf, last, static, oracle",
+    )
+    ex.add_argument("--backend", choices=("fake", "cgroup"), default="fake")
+    ex.add_argument("--repeat", type=int, default=1, help="runs per controller (seeds S..S+N-1)")
+    ex.add_argument("--seed", type=int, default=1)
+    ex.add_argument(
+        "--config",
+        dest="experiment_config",
+        metavar="FILE",
+        help="take the controller: parameters from this daemon config",
+    )
+    ex.add_argument("--out", metavar="DIR", help="write per-controller CSV, JSON and PNG here")
     return parser
 
 
@@ -163,11 +184,44 @@ def _run_replay(args: argparse.Namespace) -> int:
     return 0
 
 
+def _run_experiment(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from viresad import experiment
+
+    controllers = [f.strip() for f in args.filters.split(",") if f.strip()]
+    unknown = [c for c in controllers if c not in experiment.CONTROLLERS]
+    if unknown or not controllers:
+        raise UsageError(f"--filters: unknown controller(s) {', '.join(unknown) or '(none)'}; "
+                         f"choose from {', '.join(experiment.CONTROLLERS)}")  # fmt: skip
+    if args.repeat < 1:
+        raise UsageError("--repeat must be >= 1")
+    if args.backend != "fake":
+        raise UsageError("--backend cgroup: the real two-tier testbed is not available yet; "
+                         "use --backend fake")  # fmt: skip
+    params = load(args.experiment_config).controller if args.experiment_config else None
+    params = params or FilterParams()
+    results = {}
+    for ctl in controllers:
+        runs, summaries = [], []
+        for k in range(args.repeat):
+            rows, summary = experiment.run_controller(ctl, args.workload, args.seed + k, params)
+            runs.append(rows)
+            summaries.append(summary)
+        results[ctl] = summaries
+        if args.out:
+            experiment.write_outputs(Path(args.out), ctl, runs, summaries)
+    print(experiment.format_table(args.workload, results))
+    return 0
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:
         if args.command == "replay":
             return _run_replay(args)
+        if args.command == "experiment":
+            return _run_experiment(args)
         if not args.config:
             _parser().error("--config FILE is required to run the daemon (see config/demo.yaml)")
         config = load(args.config)

@@ -76,12 +76,14 @@ class FakeDomainConfig:
     demand: DemandConfig = field(default_factory=DemandConfig)
     noise_pct: float = 2.0  # std-dev of per-second demand noise
     cap_pct: int = 0  # cap found at start (0 = uncapped)
+    service_time_s: float = 0.04  # queue RT model: one request on an idle domain
 
 
 @dataclass(frozen=True)
 class FakeConfig:
     speedup: float = 1.0  # virtual seconds per real second
     seed: int = 1
+    rt_model: str = "queue"  # queue (processor sharing) | plant (the authors' simulation)
     domains: tuple[FakeDomainConfig, ...] = (
         FakeDomainConfig("web", demand=DemandConfig(model="wl1")),
     )
@@ -314,19 +316,21 @@ def _positive(chk: _Check, value: Any, path: Path_, kind: str = "float") -> Any:
 
 
 def _fake(chk: _Check, raw: Any, path: Path_) -> FakeConfig:
-    sec = chk.mapping(raw, path, ("speedup", "seed", "domains"))
+    sec = chk.mapping(raw, path, ("speedup", "seed", "rt_model", "domains"))
     out: dict[str, Any] = {}
     if "speedup" in sec and (v := _positive(chk, sec["speedup"], (*path, "speedup"))):
         out["speedup"] = v
     if "seed" in sec and (v := chk.typed(sec["seed"], (*path, "seed"), "int")) is not None:
         out["seed"] = v
+    if "rt_model" in sec:
+        out["rt_model"] = chk.choice(sec["rt_model"], (*path, "rt_model"), ("queue", "plant"))
     if "domains" in sec:
         dpath = (*path, "domains")
         doms = chk.mapping(sec["domains"], dpath, tuple(sec["domains"] or ()))
         if isinstance(sec["domains"], dict) and not doms:
             chk.err(dpath, "must list at least one simulated domain")
         specs = []
-        keys = ("vcpus", "demand", "noise_pct", "cap_pct")
+        keys = ("vcpus", "demand", "noise_pct", "cap_pct", "service_time_s")
         for name, body in doms.items():
             p = (*dpath, name)
             d = chk.mapping(body, p, keys)
@@ -335,6 +339,8 @@ def _fake(chk: _Check, raw: Any, path: Path_) -> FakeConfig:
                 chk.err((*p, "vcpus"), "must be >= 1")
             if vals.get("noise_pct", 0) < 0:
                 chk.err((*p, "noise_pct"), "must be >= 0")
+            if vals.get("service_time_s", 1.0) <= 0:
+                chk.err((*p, "service_time_s"), "must be > 0")
             if not 0 <= vals.get("cap_pct", 0) <= 100 * vals.get("vcpus", 1):
                 chk.err((*p, "cap_pct"), "must be in [0, 100 x vcpus]")
             demand = _demand(chk, d.get("demand"), (*p, "demand"))

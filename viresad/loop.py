@@ -11,14 +11,15 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import replace
+from typing import Protocol
 
 import numpy as np
 
 from viresad.allocation import cap_problem, to_cap
 from viresad.backends.base import Backend, BackendError, DomainInfo, DomainRef
-from viresad.bank import DomainBank
+from viresad.bank import BankStep, DomainBank
 from viresad.clock import Clock
 from viresad.config import Config
 from viresad.metrics import DomainStatus, Metrics, Snapshot
@@ -35,14 +36,34 @@ DETAIL_DOMAINS = 4  # up to this many domains, the interval log line lists each 
 RESTART_KEYS = ("backend", "xen", "fake", "sample_period", "interval", "metrics")
 
 
+class Estimator(Protocol):
+    """What the loop needs from the filters: the DomainBank, or an experiment's oracle."""
+
+    def step(self, names: Sequence[str], usage: np.ndarray) -> BankStep: ...
+
+    def remove(self, name: str) -> None: ...
+
+
+def _filter_bank(config: Config) -> DomainBank:
+    return DomainBank(config.params_for, config.groups)
+
+
 class ControlLoop:
-    def __init__(self, config: Config, backend: Backend, clock: Clock, metrics: Metrics) -> None:
+    def __init__(
+        self,
+        config: Config,
+        backend: Backend,
+        clock: Clock,
+        metrics: Metrics,
+        estimator: Callable[[Config], Estimator] | None = None,
+    ) -> None:
         self.config = config
+        self._make_estimator = estimator or _filter_bank
         self.backend = backend
         self.clock = clock
         self.metrics = metrics
         self.interval_index = 0
-        self._bank = DomainBank(config.params_for, config.groups)
+        self._bank = self._make_estimator(config)
         self._identity: dict[str, DomainInfo] = {}  # controlled name -> current instance
         self._sum: dict[str, float] = {}
         self._count: dict[str, int] = {}
@@ -83,7 +104,7 @@ class ControlLoop:
                 log.warning("reload: %s changed; restart viresad to apply it", key)
                 kept[key] = getattr(self.config, key)
         self.config = replace(new, **kept)
-        self._bank = DomainBank(self.config.params_for, self.config.groups)
+        self._bank = self._make_estimator(self.config)
         for name in list(self._identity):
             if not self._controllable(name, self._identity[name].ref.domid):
                 self._forget(name)

@@ -138,6 +138,23 @@ def response_time_s(offered_pct: np.ndarray, limit_pct: np.ndarray) -> np.ndarra
     return np.where(g < RT_F, low, 1.0 + RT_GAMMA * (g - RT_F))
 
 
+QUEUE_RHO_MAX = 0.98  # the queueing term saturates here; beyond it the backlog term grows
+
+
+def queue_response_time_s(
+    demand_pct: np.ndarray, backlog_pct: np.ndarray, limit_pct: np.ndarray, service_s: np.ndarray
+) -> np.ndarray:
+    """A processor-sharing queue per tier: RT = S / (1 - rho) + backlog / limit.
+
+    rho = demand / limit is the utilisation the arrivals ask for, S the service time of one
+    request on an idle tier, and the second term the time to work off requests left over
+    from earlier periods (the cap was too low). With S = 0.04 s: 0.2 s at rho = 0.8, the
+    paper's operating point (c = 0.8), and 0.5 s near rho = 0.92.
+    """
+    rho = np.minimum(np.asarray(demand_pct, dtype=float) / limit_pct, QUEUE_RHO_MAX)
+    return service_s / (1.0 - rho) + np.asarray(backlog_pct, dtype=float) / limit_pct
+
+
 def wl_clients(t_s: np.ndarray, clients: float, step_clients: float) -> np.ndarray:
     """WL1/WL2 client count at model time t: base plus the two steps, every 250 s."""
     phase = np.mod(np.asarray(t_s, dtype=float), WL_PERIOD_S)
@@ -724,6 +741,7 @@ class FakeBackend:
             first_limit = np.where(self._lim_dirty, weighted, limit)
             self._lim_dirty[:] = False
         offered = np.empty_like(demand)
+        left = np.empty_like(demand)  # backlog after each period
         served = np.empty_like(demand)
         backlog = self._backlog
         bound = self._bound
@@ -735,14 +753,21 @@ class FakeBackend:
             served[s] = done
             rest = total - done
             backlog = np.minimum(rest, bound)
+            left[s] = backlog
             dropped += rest - backlog
         self._backlog = backlog
         self._demand_sum += demand.sum(axis=0) * sp
         self._served_sum += served.sum(axis=0) * sp
         self._dropped_sum += dropped * sp
-        rt = response_time_s(offered, limit)
-        if m and first_limit is not limit:
-            rt[0] = response_time_s(offered[0], first_limit)
+        if self.config.rt_model == "queue":
+            service = np.array([spec.service_time_s for spec in self._specs])
+            rt = queue_response_time_s(demand, left, limit, service)
+            if m and first_limit is not limit:
+                rt[0] = queue_response_time_s(demand[0], left[0], first_limit, service)
+        else:
+            rt = response_time_s(offered, limit)
+            if m and first_limit is not limit:
+                rt[0] = response_time_s(offered[0], first_limit)
         self._emit(k0, served, rt)
 
     def _emit(self, k0: int, served: np.ndarray, rt: np.ndarray) -> None:
