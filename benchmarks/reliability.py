@@ -67,7 +67,7 @@ def main() -> None:
           f"max {max(rss):.1f}")  # fmt: skip
 
     if not args.skip_xen:
-        from xen_faults import run_faults
+        from xen_faults import INTERVAL_S, run_faults
 
         with tempfile.TemporaryDirectory() as tmp:
             run = run_faults(Path(tmp))
@@ -75,10 +75,16 @@ def main() -> None:
         print(f"xen faults (real daemon, mock xl/xentop): {len(run.cases)} cases {dict(kinds)}")
         print(f"  daemon alive after every fault: {all(c.alive for c in run.cases)}; "
               f"exit code {run.exit_code}")  # fmt: skip
-        within = [c for c in run.cases if c.recovered and c.recovery_s <= 2 * 2 + 3]
-        worst = max((c.recovery_s or 0) for c in run.cases)
-        print(f"  recovered within one interval of the fault clearing: {len(within)}/"
-              f"{len(run.cases)} (slowest {worst:.1f} s, interval 2 s)")  # fmt: skip
+        # Recovery: from the fault clearing to the right cap in force again. The interval in
+        # progress may be partial, the next complete one (2 s) must be normal; xentop faults
+        # add its respawn and the dropped first frame (1 s each).
+        bound = 2 * INTERVAL_S + 3
+        within = [c for c in run.cases if c.recovered and c.recovery_s <= bound]
+        print(f"  recovered by the first complete interval after the fault cleared: "
+              f"{len(within)}/{len(run.cases)}")  # fmt: skip
+        slowest = sorted(run.cases, key=lambda c: -(c.recovery_s or 1e9))[:4]
+        print("  slowest recoveries (interval 2 s): " + "; ".join(
+            f"{c.label} {c.recovery_s:.1f} s" for c in slowest))  # fmt: skip
         print(f"  cap calls checked: forbidden or out-of-bounds: {len(run.violations)}")
 
     from test_config import INVALID

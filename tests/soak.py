@@ -33,8 +33,7 @@ MODELS = (
 FAULTS = (
     ("poll", "exit_status"), ("poll", "timeout"), ("poll", "parse"),
     ("set_cap", "exit_status"), ("set_cap", "timeout"), ("set_cap", "not_found"),
-    ("read_caps", "exit_status"),
-)  # fmt: skip
+)  # fmt: skip  (read_caps runs once, at start: a fault injected later would never fire)
 
 
 @dataclass
