@@ -31,8 +31,12 @@ MODELS = (
     DemandConfig(model="step", pct=15.0, step_pct=80.0, at_s=200.0),
 )
 FAULTS = (
-    ("poll", "exit_status"), ("poll", "timeout"), ("poll", "parse"),
-    ("set_cap", "exit_status"), ("set_cap", "timeout"), ("set_cap", "not_found"),
+    ("poll", "exit_status"),
+    ("poll", "timeout"),
+    ("poll", "parse"),
+    ("set_cap", "exit_status"),
+    ("set_cap", "timeout"),
+    ("set_cap", "not_found"),
 )  # fmt: skip  (read_caps runs once, at start: a fault injected later would never fire)
 
 

@@ -135,3 +135,21 @@ def test_values_and_overrides(tmp_path):
     group = cfg.effective_params("web")
     assert group.filter == "hinf" and group.theta == 0.1  # the paper's MIMO theta
     assert cfg.metrics.address == ("::1", 9100)
+
+
+@pytest.mark.parametrize(
+    ("text", "fragment"),
+    [
+        ("cgroup:\n  domains: {web: .}\n", "below the root"),
+        ("cgroup:\n  domains: {web: /abs}\n", "below the root"),
+        ("cgroup:\n  domains: {web: a/../..}\n", "below the root"),
+        ("cgroup:\n  domains: {web: a/b, db: a/b/}\n", "already another domain's"),
+        ("cgroup:\n  period_us: 10\n", "CFS range"),
+        ("cgroup:\n  root: sys/fs\n", "absolute path"),
+    ],
+)
+def test_invalid_cgroup_sections(tmp_path, capsys, text, fragment):
+    path = tmp_path / "host.yaml"
+    path.write_text(text)
+    assert main(["--config", str(path), "--check"]) == 2
+    assert fragment in capsys.readouterr().err

@@ -366,8 +366,11 @@ def _cgroup(chk: _Check, raw: Any, path: Path_) -> CgroupConfig:
             if chk.typed(rel, p, "str") is None:
                 continue
             parts = Path(rel).parts
-            if not rel or Path(rel).is_absolute() or ".." in parts:
-                chk.err(p, f"must be a cgroup path relative to the root, got {rel!r}")
+            if not parts or Path(rel).is_absolute() or ".." in parts:
+                chk.err(p, f"must be a cgroup path below the root, got {rel!r}")
+                continue
+            if any(Path(rel) == Path(other) for _, other in domains):
+                chk.err(p, f"cgroup {rel!r} is already another domain's")
                 continue
             domains.append((name, rel))
     return CgroupConfig(domains=tuple(domains), **vals)

@@ -57,6 +57,10 @@ def make_backend(config: Config) -> tuple[Backend, Clock]:
             timeout_s=config.xen.timeout_s,
         )  # fmt: skip
         return backend, RealClock()
+    if config.backend == "cgroup":
+        from viresad.backends.cgroup import CgroupBackend
+
+        return CgroupBackend(config.cgroup, sample_period_s=config.sample_period), RealClock()
     from viresad.backends.fake import FakeBackend
 
     clock: Clock = RealClock() if config.fake.speedup == 1 else ScaledClock(config.fake.speedup)

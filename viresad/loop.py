@@ -44,6 +44,13 @@ class Estimator(Protocol):
     def remove(self, name: str) -> None: ...
 
 
+def _counters(t: object) -> tuple[int, int, float] | None:
+    """A backend's throttling record (cgroup) as (periods, throttled periods, seconds)."""
+    if t is None:
+        return None
+    return (t.nr_periods, t.nr_throttled, t.throttled_s)  # type: ignore[attr-defined]
+
+
 def _filter_bank(config: Config) -> DomainBank:
     return DomainBank(config.params_for, config.groups)
 
@@ -208,6 +215,7 @@ class ControlLoop:
                     rise = float("inf") if current is None else cap - current
                     pending.append((rise, info, cap))
             caps_ok &= self._write_caps(pending)
+            throttling = self.backend.throttling() if hasattr(self.backend, "throttling") else {}
             for i, name in enumerate(step.names):
                 info = self._identity[name]
                 rt = None
@@ -218,7 +226,7 @@ class ControlLoop:
                     filter=self.config.effective_params(name).filter,
                     usage_pct=float(step.usage[i]), prediction_pct=float(step.prediction[i]),
                     cap_pct=self._cap_in_force.get(info.ref, 0), gain=float(step.gain[i]),
-                    response_time_s=rt,
+                    response_time_s=rt, throttling=_counters(throttling.get(info.ref)),
                 )  # fmt: skip
         self._clear_interval()
         snapshot = Snapshot(

@@ -38,6 +38,8 @@ class DomainStatus:
     cap_pct: int  # in force (dry run: the cap that would be written)
     gain: float
     response_time_s: float | None = None  # the fake backend's model only
+    # CFS bandwidth counters, cumulative (cgroup backend only): periods, throttled, seconds
+    throttling: tuple[int, int, float] | None = None
 
 
 @dataclass(frozen=True)
@@ -89,7 +91,26 @@ class _SnapshotCollector(Collector):
             "Modelled mean response time over the last interval (fake backend only).",
             labels=["domain"],
         )
+        thr = {
+            "periods": CounterMetricFamily(
+                "viresad_domain_cfs_periods", "CFS enforcement periods (cgroup backend).",
+                labels=["domain"],
+            ),
+            "throttled": CounterMetricFamily(
+                "viresad_domain_cfs_throttled_periods",
+                "CFS periods in which the domain was throttled (cgroup backend).",
+                labels=["domain"],
+            ),
+            "seconds": CounterMetricFamily(
+                "viresad_domain_cfs_throttled_seconds",
+                "Time the domain's tasks spent throttled (cgroup backend).", labels=["domain"],
+            ),
+        }  # fmt: skip
         for d in snap.domains:
+            if d.throttling is not None:
+                thr["periods"].add_metric([d.name], d.throttling[0])
+                thr["throttled"].add_metric([d.name], d.throttling[1])
+                thr["seconds"].add_metric([d.name], d.throttling[2])
             fams["usage"].add_metric([d.name], d.usage_pct / 100.0)
             fams["pred"].add_metric([d.name], d.prediction_pct / 100.0)
             fams["cap"].add_metric([d.name], d.cap_pct / 100.0)
@@ -100,6 +121,7 @@ class _SnapshotCollector(Collector):
         yield from fams.values()
         if rt.samples:
             yield rt
+        yield from (f for f in thr.values() if f.samples)
         yield GaugeMetricFamily(
             "viresad_domains", "Domains under control in the last interval.",
             value=len(snap.domains),

@@ -48,7 +48,7 @@ class BackendError(Exception):
     """A hypervisor tool failed. `operation` and `kind` label the error metric.
 
     kind: spawn, timeout, exit_status, parse, identity (the domain is not certainly the one
-    meant), not_found, unsupported (a scheduler without caps).
+    meant), not_found, unsupported (a scheduler without caps), read, write, permission.
     """
 
     operation: str  # e.g. "list", "sample", "poll", "set_cap", "read_caps"
