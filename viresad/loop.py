@@ -172,11 +172,7 @@ class ControlLoop:
                 log.info("domain %s restarted as domid %d: filter starts over", name,
                          now.ref.domid)  # fmt: skip
                 self._forget(name)
-        for name, info in present.items():
-            if name not in self._identity:
-                self._identity[name] = info
-            else:
-                self._identity[name] = info  # vCPU count may change
+        self._identity.update(present)  # new domains, and vCPU counts that changed
 
     def _forget(self, name: str) -> None:
         info = self._identity.pop(name, None)
