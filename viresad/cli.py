@@ -196,22 +196,29 @@ def _run_experiment(args: argparse.Namespace) -> int:
                          f"choose from {', '.join(experiment.CONTROLLERS)}")  # fmt: skip
     if args.repeat < 1:
         raise UsageError("--repeat must be >= 1")
-    if args.backend != "fake":
-        raise UsageError("--backend cgroup: the real two-tier testbed is not available yet; "
-                         "use --backend fake")  # fmt: skip
+    runner = experiment.run_controller
+    if args.backend == "cgroup":
+        from viresad.testbed.run import run_testbed_controller, testbed_available
+
+        if "oracle" in controllers:
+            raise UsageError("--backend cgroup: 'oracle' exists only on the simulated host")
+        reason = testbed_available()
+        if reason:
+            raise UsageError(f"--backend cgroup: {reason}")
+        runner = run_testbed_controller
     params = load(args.experiment_config).controller if args.experiment_config else None
     params = params or FilterParams()
     results = {}
     for ctl in controllers:
         runs, summaries = [], []
         for k in range(args.repeat):
-            rows, summary = experiment.run_controller(ctl, args.workload, args.seed + k, params)
+            rows, summary = runner(ctl, args.workload, args.seed + k, params)
             runs.append(rows)
             summaries.append(summary)
         results[ctl] = summaries
         if args.out:
             experiment.write_outputs(Path(args.out), ctl, runs, summaries)
-    print(experiment.format_table(args.workload, results))
+    print(experiment.format_table(args.workload, results, args.backend))
     return 0
 
 

@@ -153,7 +153,7 @@ def summarize(controller: str, rows: list[dict[str, float]]) -> Summary:
     )
 
 
-def format_table(workload: str, results: dict[str, list[Summary]]) -> str:
+def format_table(workload: str, results: dict[str, list[Summary]], backend: str = "fake") -> str:
     """The paper's table, one row per controller; mean±std over repeats when repeated."""
     names = [n for n, *_ in TIERS]
     header = ["controller", "CR"]
@@ -175,7 +175,8 @@ def format_table(workload: str, results: dict[str, list[Summary]]) -> str:
         row.append(cell([r.slo_obedience for r in runs], ".2f"))
         table.append(row)
     widths = [max(len(r[i]) for r in table) for i in range(len(header))]
-    lines = [f"workload {workload} on the simulated host"]
+    where = "the simulated host" if backend == "fake" else "the real two-tier testbed (cgroups)"
+    lines = [f"workload {workload} on {where}"]
     for r in table:
         cells = zip(r, widths, strict=True)
         lines.append(

@@ -1,0 +1,330 @@
+"""The client emulator: closed-loop emulated users walking RUBiS's browsing mix.
+
+Each emulated client is one asyncio task: think, pick the next page from the transition
+table, send one HTTP/1.1 GET on a new connection (the sync server closes it after the
+reply), read the whole reply, record (completion time, response time, status), repeat.
+The response time runs from before `connect` to the last byte, so it includes the wait in
+the server's listen queue: that is where a capped web tier makes clients wait. One event
+loop in one process drives all clients (no thread or process per client: the load
+generator stays small on the machine's second CPU, and every request is timed exactly).
+
+Think time: TPC-W's (as RUBiS's client), exponential with mean 7 s, truncated at 70 s
+(`min(Exp(7 s), 70 s)`); each client starts with one think so that clients added at once do
+not fire in step. The table's per-state "transition waiting time" column is not used
+(RUBiS uses it only when TPC-W think time is off).
+
+Transition table (`browse_only_transitions.txt`, from the RUBiS distribution, Copyright
+2002 Rice University, E. Cecchet and J. Marguerite, BSD-style licence; see the README's
+note): columns are the FROM state, rows the TO state; the "Back probability" row sends
+the client to the page it came from, "End of Session" ends the session (the client starts
+a new one at Home after a think). A column's probabilities are normalized to sum to one
+(the shipped columns sum to 0.99-1.2).
+
+Page parameters are drawn uniformly from the generated id ranges (RUBiS's client parses
+the ids out of the previous page; this one keeps the session's category and region, and
+`SearchItemsInCategory`/`SearchItemsInRegion` repeated from themselves ask the next page).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import itertools
+import math
+import random
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from importlib import resources
+
+THINK_MEAN_S = 7.0
+THINK_MAX_S = 70.0
+BACK = "Back"
+
+# The browsing mix's pages and the app's URL for each (None = no parameters)
+PAGES = {
+    "Home": "/",
+    "Browse": "/Browse",
+    "BrowseCategories": "/BrowseCategories",
+    "SearchItemsInCategory": "/SearchItemsInCategory",
+    "BrowseRegions": "/BrowseRegions",
+    "BrowseCategoriesInRegion": "/BrowseCategoriesInRegion",
+    "SearchItemsInRegion": "/SearchItemsInRegion",
+    "ViewItem": "/ViewItem",
+    "ViewUserInfo": "/ViewUserInfo",
+    "ViewBidHistory": "/ViewBidHistory",
+    "AboutMe": "/AboutMe",
+}
+
+
+def think_time(rng: random.Random, mean_s: float = THINK_MEAN_S,
+               max_s: float = THINK_MAX_S) -> float:  # fmt: skip
+    """TPC-W think time: exponential with mean `mean_s`, truncated at `max_s`."""
+    return min(rng.expovariate(1.0 / mean_s), max_s)
+
+
+@dataclass(frozen=True)
+class TransitionTable:
+    states: tuple[str, ...]
+    # for each FROM state: (to-states incl. BACK and None = end, cumulative probabilities)
+    choices: dict[str, tuple[tuple[str | None, ...], tuple[float, ...]]]
+    wait_ms: dict[str, float]
+
+    @classmethod
+    def parse(cls, text: str) -> TransitionTable:
+        lines = [ln.rstrip("\r") for ln in text.split("\n")]
+        start = next(i for i, ln in enumerate(lines) if ln.startswith("From"))
+        n_cols = len(lines[start].split("\t")) - 2  # label column, waiting time column
+        states: list[str] = []
+        matrix: list[list[float]] = []
+        back = end = None
+        wait: dict[str, float] = {}
+        for ln in lines[start + 1 :]:
+            cells = ln.split("\t")
+            if not cells or not cells[0].strip():
+                break
+            label = cells[0].strip()
+            values = [float(c) if c.strip() else 0.0 for c in cells[1 : n_cols + 1]]
+            if label == "Back probability":
+                back = values
+            elif label == "End of Session":
+                end = values
+            elif label.endswith("probability"):
+                continue
+            else:
+                states.append(label)
+                matrix.append(values)
+                if len(cells) > n_cols + 1 and cells[n_cols + 1].strip():
+                    wait[label] = float(cells[n_cols + 1])
+        if len(states) != n_cols or back is None or end is None:
+            raise ValueError(f"transition table: {len(states)} states for {n_cols} columns, "
+                             "or no Back/End of Session row")  # fmt: skip
+        choices = {}
+        for j, frm in enumerate(states):
+            targets: list[str | None] = []
+            probs: list[float] = []
+            for i, to in enumerate(states):
+                if matrix[i][j] > 0:
+                    targets.append(to)
+                    probs.append(matrix[i][j])
+            if back[j] > 0:
+                targets.append(BACK)
+                probs.append(back[j])
+            if end[j] > 0:
+                targets.append(None)
+                probs.append(end[j])
+            total = sum(probs)
+            if total <= 0:
+                continue
+            acc, cum = 0.0, []
+            for p in probs:
+                acc += p / total
+                cum.append(acc)
+            cum[-1] = 1.0
+            choices[frm] = (tuple(targets), tuple(cum))
+        return cls(tuple(states), choices, wait)
+
+    @classmethod
+    def packaged(cls) -> TransitionTable:
+        text = resources.files(__package__).joinpath("browse_only_transitions.txt")
+        return cls.parse(text.read_text(encoding="utf-8"))
+
+    def probability(self, frm: str, to: str | None) -> float:
+        targets, cum = self.choices[frm]
+        out, prev = 0.0, 0.0
+        for t, c in zip(targets, cum, strict=True):
+            if t == to:
+                out += c - prev
+            prev = c
+        return out
+
+    def reachable(self, start: str = "Home") -> set[str]:
+        seen, todo = {start}, [start]
+        while todo:
+            for t in self.choices.get(todo.pop(), ((), ()))[0]:
+                if t not in (None, BACK) and t not in seen:
+                    seen.add(t)
+                    todo.append(t)
+        return seen
+
+    def draw(self, rng: random.Random, frm: str) -> str | None:
+        targets, cum = self.choices[frm]
+        u = rng.random()
+        for t, c in zip(targets, cum, strict=True):
+            if u < c:
+                return t
+        return targets[-1]
+
+
+@dataclass
+class Session:
+    """One user's walk: the current page, the pages to go back to, its category/region."""
+
+    table: TransitionTable
+    rng: random.Random
+    ids: dict[str, int]
+    state: str | None = None  # None: a new session starts at Home
+    stack: list[str] = field(default_factory=list)
+    category: int = 1
+    region: int = 1
+    page: int = 0
+
+    def next_state(self) -> str:
+        if self.state is None:
+            self.stack.clear()
+            self.state = "Home"
+            return self.state
+        nxt = self.table.draw(self.rng, self.state)
+        if nxt is None:  # end of session: the next request starts a new one at Home
+            self.state = None
+            self.stack.clear()
+            self.state = "Home"
+            return self.state
+        if nxt == BACK:
+            nxt = self.stack.pop() if self.stack else "Home"
+        else:
+            self.stack.append(self.state)
+            if len(self.stack) > 50:
+                del self.stack[0]
+        prev, self.state = self.state, nxt
+        self._params(prev, nxt)
+        return nxt
+
+    def _params(self, prev: str, nxt: str) -> None:
+        rnd = self.rng.randint
+        if nxt in ("SearchItemsInCategory", "SearchItemsInRegion"):
+            if prev == nxt:
+                self.page += 1
+            else:
+                self.page = 0
+                self.category = rnd(1, self.ids["categories"])
+        elif nxt == "BrowseCategoriesInRegion":
+            self.region = rnd(1, self.ids["regions"])
+
+    def url(self, state: str) -> str:
+        rnd = self.rng.randint
+        path = PAGES.get(state)
+        if path is None:
+            raise ValueError(f"page {state!r} is not in the browsing mix")
+        if state == "SearchItemsInCategory":
+            return f"{path}?category={self.category}&page={self.page}"
+        if state == "SearchItemsInRegion":
+            return f"{path}?category={self.category}&region={self.region}&page={self.page}"
+        if state == "BrowseCategoriesInRegion":
+            return f"{path}?region={self.region}"
+        if state in ("ViewItem", "ViewBidHistory"):
+            return f"{path}?itemId={rnd(1, self.ids['items'])}"
+        if state in ("ViewUserInfo", "AboutMe"):
+            return f"{path}?userId={rnd(1, self.ids['users'])}"
+        return path
+
+
+@dataclass(frozen=True)
+class Request:
+    done_s: float  # clock at the last byte (or the failure)
+    rt_s: float
+    status: int  # HTTP status; 0 = connection error or timeout
+    state: str
+
+
+async def http_get(host: str, port: int, path: str, timeout_s: float) -> int:
+    """One GET on a new connection; returns the status once the whole reply is read."""
+
+    async def go() -> int:
+        reader, writer = await asyncio.open_connection(host, port)
+        try:
+            writer.write(f"GET {path} HTTP/1.1\r\nHost: {host}\r\nConnection: close\r\n\r\n"
+                         .encode("ascii"))  # fmt: skip
+            await writer.drain()
+            data = await reader.read()
+        finally:
+            writer.close()
+        try:
+            return int(data.split(b" ", 2)[1])
+        except (IndexError, ValueError):
+            return 0
+
+    try:
+        return await asyncio.wait_for(go(), timeout_s)
+    except (TimeoutError, OSError):
+        return 0
+
+
+class ClientEmulator:
+    """`target(t)` closed-loop clients (t = seconds since start), adjusted every second.
+
+    A client whose index is no longer below the target stops after its current think or
+    request. `rate_factor(second)` (WL2's burstiness; 1 by default) divides the think times
+    drawn in that second.
+    """
+
+    def __init__(self, host: str, port: int, target: Callable[[float], int],
+                 ids: dict[str, int], seed: int = 1, table: TransitionTable | None = None,
+                 think_mean_s: float = THINK_MEAN_S, think_max_s: float = THINK_MAX_S,
+                 timeout_s: float = 60.0,
+                 rate_factor: Callable[[int], float] | None = None,
+                 now: Callable[[], float] = time.monotonic) -> None:  # fmt: skip
+        self.host, self.port, self.target, self.ids = host, port, target, ids
+        self.table = table or TransitionTable.packaged()
+        self.seed = seed
+        self.think_mean_s, self.think_max_s, self.timeout_s = think_mean_s, think_max_s, timeout_s
+        self.rate_factor = rate_factor or (lambda _s: 1.0)
+        self.now = now
+        self.requests: list[Request] = []
+        self.active: list[tuple[float, int]] = []  # (clock, running clients) every second
+        self.t0 = 0.0
+        self._tasks: dict[int, asyncio.Task[None]] = {}
+        self._target_now = 0
+
+    def _think(self, rng: random.Random) -> float:
+        factor = self.rate_factor(int(self.now() - self.t0))
+        return think_time(rng, self.think_mean_s, self.think_max_s) / max(factor, 1e-3)
+
+    async def _client(self, index: int) -> None:
+        rng = random.Random(self.seed * 1_000_003 + index)
+        session = Session(self.table, rng, self.ids)
+        while True:
+            await asyncio.sleep(self._think(rng))
+            if index >= self._target_now:
+                return
+            state = session.next_state()
+            path = session.url(state)
+            t = self.now()
+            status = await http_get(self.host, self.port, path, self.timeout_s)
+            done = self.now()
+            self.requests.append(Request(done, done - t, status, state))
+
+    def _adjust(self) -> None:
+        self._target_now = want = max(0, int(self.target(self.now() - self.t0)))
+        for i, task in list(self._tasks.items()):
+            if task.done():
+                del self._tasks[i]
+        for i in range(want):
+            if i not in self._tasks:
+                self._tasks[i] = asyncio.ensure_future(self._client(i))
+        self.active.append((self.now(), want))
+
+    async def run(self, stop: Callable[[], bool], t0: float | None = None,
+                  max_s: float = math.inf) -> None:  # fmt: skip
+        """Drive the clients until `stop()` or `max_s` seconds; then cancel them all."""
+        self.t0 = self.now() if t0 is None else t0
+        try:
+            while not stop() and self.now() - self.t0 < max_s:
+                self._adjust()
+                next_tick = self.t0 + math.floor(self.now() - self.t0) + 1.0
+                await asyncio.sleep(max(0.0, next_tick - self.now()))
+        finally:
+            for task in self._tasks.values():
+                task.cancel()
+            await asyncio.gather(*self._tasks.values(), return_exceptions=True)
+            self._tasks.clear()
+
+
+def window_metrics(requests: list[Request], edges: list[float]) -> list[tuple[float, int, int]]:
+    """Per window (edges[k-1], edges[k]]: (mean RT of the successful requests completed in
+    it, nan if none; completed successful requests; failed requests)."""
+    out = []
+    for lo, hi in itertools.pairwise(edges):
+        ok = [r.rt_s for r in requests if lo < r.done_s <= hi and r.status == 200]
+        bad = sum(1 for r in requests if lo < r.done_s <= hi and r.status != 200)
+        out.append((sum(ok) / len(ok) if ok else math.nan, len(ok), bad))
+    return out
