@@ -31,6 +31,14 @@ class NotifySocket:
             got.append(data)
         return got
 
+    def collect_until(self, message: str, count: int, timeout_s: float) -> int:
+        """Collect until `count` copies of `message` arrived (or time ran out)."""
+        end = time.monotonic() + timeout_s
+        seen = 0
+        while time.monotonic() < end and seen < count:
+            seen += self.collect(0.2).count(message)
+        return seen
+
     def close(self):
         self.sock.close()
 
@@ -68,14 +76,13 @@ def test_daemon_notifies_and_watchdog_stops_while_stuck(tmp_path, notify):
     }
     d = DaemonProcess(cfg, env=env)
     try:
-        first = notify.collect(4)
-        assert first[0].startswith("READY=1")
-        assert first.count("WATCHDOG=1") >= 2
+        assert notify.collect_until("WATCHDOG=1", 2, timeout_s=20) == 2
+        assert notify.messages[0][1].startswith("READY=1")
         # Every xl call now hangs (up to its 8 s timeout): the loop is stuck in a call.
         state["faults"] = {"*": {"hang_s": 60}}
         mockxen.write_state(str(state_path), state)
         t_fault = time.monotonic()
-        notify.collect(8)  # the mapping refresh (every 5 s) runs into the hang
+        notify.collect(12)  # the mapping refresh (every 5 s) runs into the 8-s hang
         t_end = time.monotonic()
         pings = [t for t, m in notify.messages if m == "WATCHDOG=1" and t >= t_fault]
         marks = [t_fault, *pings, t_end]
@@ -83,7 +90,8 @@ def test_daemon_notifies_and_watchdog_stops_while_stuck(tmp_path, notify):
         assert max(gaps) >= 5.0, gaps  # no ping while the loop waited on xl
         state.pop("faults")
         mockxen.write_state(str(state_path), state)
-        assert notify.collect(12).count("WATCHDOG=1") >= 3  # fed again once it recovered
+        # fed again once it recovered
+        assert notify.collect_until("WATCHDOG=1", 3, timeout_s=20) == 3
         assert d.stop() == 0
         notify.collect(0.5)
         assert "STOPPING=1" in [m for _, m in notify.messages]
