@@ -1,8 +1,11 @@
 import csv
 import gzip
 import json
+import os
+import stat
 import subprocess
 import sys
+import threading
 
 import numpy as np
 import pytest
@@ -131,3 +134,15 @@ def test_real_rubis_traces(shared_dir):
         assert all(r.intervals == 99 for r in runs.values())
         # all filters allocate above the mean usage on these traces
         assert all(r.mean_allocation_pct > r.mean_usage_pct for r in runs.values())
+
+
+def test_out_to_a_device_is_written_in_place_not_replaced(tmp_path):
+    fifo = tmp_path / "pipe"
+    os.mkfifo(fifo)
+    got = []
+    reader = threading.Thread(target=lambda: got.append(fifo.read_text()))
+    reader.start()
+    assert main(["replay", str(TRACE), "--out", str(fifo)]) == 0
+    reader.join(10)
+    assert got and got[0].startswith("time,domain,usage,prediction,allocation")
+    assert stat.S_ISFIFO(fifo.stat().st_mode)  # still a FIFO, not a regular file

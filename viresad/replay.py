@@ -14,6 +14,7 @@ import tempfile
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import TextIO
 
 import numpy as np
 
@@ -136,7 +137,10 @@ def summarize(trace: Trace, run: ReplayRun) -> Summary:
 
 
 def write_runs_csv(path: str | Path, trace: Trace, runs: Sequence[ReplayRun]) -> None:
-    """One row per input row, input order; written to a temp file then renamed (atomic)."""
+    """One row per input row, input order; written to a temp file then renamed (atomic).
+
+    A target that exists and is not a regular file (/dev/null, a FIFO) is written in place:
+    renaming over it would replace the device with a file."""
     path = Path(path)
     if len(runs) == 1:
         header = ["time", "domain", "usage", "prediction", "allocation"]
@@ -147,14 +151,22 @@ def write_runs_csv(path: str | Path, trace: Trace, runs: Sequence[ReplayRun]) ->
     columns = [trace.time_s, trace.usage_pct]
     for r in runs:
         columns += [r.prediction, r.allocation]
+    text = [[f"{x:.10g}" for x in columns[0].tolist()], list(trace.domain)]
+    text += [[f"{x:.6f}" for x in col.tolist()] for col in columns[1:]]
+
+    def write(fh: TextIO) -> None:
+        w = csv.writer(fh)
+        w.writerow(header)
+        w.writerows(zip(*text, strict=True))
+
+    if path.exists() and not path.is_file():
+        with open(path, "w", newline="", encoding="utf-8") as fh:
+            write(fh)
+        return
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent or ".")
     try:
         with os.fdopen(fd, "w", newline="", encoding="utf-8") as fh:
-            w = csv.writer(fh)
-            w.writerow(header)
-            text = [[f"{x:.10g}" for x in columns[0].tolist()], list(trace.domain)]
-            text += [[f"{x:.6f}" for x in col.tolist()] for col in columns[1:]]
-            w.writerows(zip(*text, strict=True))
+            write(fh)
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
