@@ -30,6 +30,10 @@ import urllib.request
 from dataclasses import dataclass
 from pathlib import Path
 
+# The hypervisor's view is parsed independently of viresad's parsers (it is the truth the
+# tests check viresad against), by the same code host-side and in Dom0.
+from realxen.recorder import parse_caps
+
 HERE = Path(__file__).resolve().parent
 REPO = HERE.parent
 CACHE = Path(os.environ.get("VIRESAD_REALXEN_CACHE", "/var/cache/viresad-realxen"))
@@ -102,16 +106,6 @@ def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
-
-
-def parse_caps(text: str) -> dict[str, int]:
-    """`xl sched-credit[2]` (all pools or -d DOM) -> {name: cap}."""
-    caps = {}
-    for line in text.splitlines():
-        f = line.split()
-        if len(f) >= 4 and f[-3].isdigit() and f[-2].isdigit() and f[-1].lstrip("-").isdigit():
-            caps[" ".join(f[:-3])] = int(f[-1])
-    return caps
 
 
 def parse_xentop(text: str) -> list[dict[str, float]]:

@@ -15,7 +15,8 @@ import sys
 import time
 
 
-def parse_caps(text):
+def parse_caps(text: str) -> dict[str, int]:
+    """`xl sched-credit[2]` (all pools or -d DOM) -> {name: cap}."""
     caps = {}
     for line in text.splitlines():
         f = line.split()
