@@ -194,9 +194,11 @@ class ControlLoop:
         caps_ok = True
         if step is not None:
             pending: list[tuple[float, DomainInfo, int]] = []
+            filters: list[str] = []
             for i, name in enumerate(step.names):
                 info = self._identity[name]
                 params = self.config.effective_params(name)
+                filters.append(params.filter)
                 cap = min(
                     to_cap(float(step.allocation[i]), params.a_min, params.a_max),
                     100 * info.max_vcpus,
@@ -219,7 +221,7 @@ class ControlLoop:
                     rt = self._rt_sum[name] / self._rt_count[name]
                 self._status[name] = DomainStatus(
                     name=name, domid=info.ref.domid,
-                    filter=self.config.effective_params(name).filter,
+                    filter=filters[i],
                     usage_pct=float(step.usage[i]), prediction_pct=float(step.prediction[i]),
                     cap_pct=self._cap_in_force.get(info.ref, 0), gain=float(step.gain[i]),
                     response_time_s=rt, throttling=_counters(throttling.get(info.ref)),

@@ -7,7 +7,6 @@ domain simply disappears. The daemon's own events use ordinary Counter/Histogram
 
 from __future__ import annotations
 
-import threading
 from collections.abc import Iterator
 from dataclasses import dataclass
 
@@ -201,7 +200,6 @@ class Metrics:
             "viresad_config_reloads", "SIGHUP reloads by result (ok, invalid).", ["result"],
             registry=r,
         )  # fmt: skip
-        self._lock = threading.Lock()
 
     def publish(self, snapshot: Snapshot) -> None:
         self._snapshots.publish(snapshot)
