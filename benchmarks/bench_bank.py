@@ -54,7 +54,7 @@ def main() -> None:
     args = ap.parse_args()
     rng = np.random.default_rng(1)
     print(f"{'filter':>7} {'domains':>8} {'bank steps/s':>14} {'loop steps/s':>14} {'speed-up':>9}")
-    for kind in ("kalman", "hinf", "mcckf", "mixed"):
+    for kind in ("kalman", "hinf", "mcckf", "adaptive", "mixed"):
         for n, steps in ((1, 2000), (100, 500), (10_000, 50)):
             usage = np.clip(40 + 15 * rng.standard_normal((steps, n)), 0, 200)
             bank = bench_bank(kind, n, steps, usage)
@@ -65,7 +65,7 @@ def main() -> None:
     if not day.exists():
         print(f"replay: skipped, {day} not found (pass --shared)")
         return
-    for extra in ([], ["--out", os.devnull]):
+    for extra in ([], ["--out", os.devnull], ["--filter", "adaptive"]):
         cmd = [sys.executable, "-m", "viresad", "replay", str(day), *extra]
         best = min(_wall(cmd) for _ in range(3))
         label = " ".join(["viresad replay", day.name, *extra])

@@ -6,7 +6,7 @@ from hypothesis import strategies as st
 
 from viresad.bank import MimoGroup, SisoBank
 from viresad.filters import KIND_CODES, mimo_update, siso_update
-from viresad.params import FILTERS, FilterParams
+from viresad.params import FILTERS, PAPER_FILTERS, FilterParams
 from viresad.reference import ScalarFilter
 
 usage = st.floats(min_value=0.0, max_value=400.0, allow_nan=False)
@@ -32,8 +32,28 @@ def params(draw, filters=FILTERS):
         clamp_state=draw(st.booleans()),
         floor_at_usage=draw(st.booleans()),
     )
+    if p.filter == "adaptive":
+        c_min = draw(st.floats(min_value=0.05, max_value=1.0))
+        p = FilterParams(**{
+            **vars(p),
+            "predictor": draw(st.sampled_from(PAPER_FILTERS)),
+            "estimate_v": draw(st.booleans()),
+            "v_window": draw(st.integers(min_value=3, max_value=30)),
+            "target_exceedance": draw(st.floats(min_value=0.001, max_value=0.5)),
+            "error_window": draw(st.integers(min_value=5, max_value=60)),
+            "c_min": c_min,
+            "c_max": draw(st.floats(min_value=c_min, max_value=1.0)),
+            "saturation_margin": draw(st.floats(min_value=0.0, max_value=0.4)),
+            "throttle_threshold": draw(st.floats(min_value=0.01, max_value=1.0)),
+            "saturation_growth": draw(st.floats(min_value=1.0, max_value=3.0)),
+            "max_drop": draw(st.floats(min_value=0.01, max_value=1.0)),
+        })  # fmt: skip
     assert p.problems() == []
     return p
+
+
+caps = st.none() | st.just(float("nan")) | st.floats(min_value=1.0, max_value=400.0)
+shares = st.none() | st.floats(min_value=0.0, max_value=1.0)
 
 
 @settings(max_examples=150, deadline=None)
@@ -85,10 +105,21 @@ def test_bank_equals_loop_of_single_filters(ps, data):
         ys = [data.draw(usage) for _ in idx]
         if not idx:
             continue
-        r = bank.step(np.array([slots[i] for i in idx]), np.array(ys))
+        # What the loop passes: the cap in force (NaN: unknown) and the throttled share.
+        cap = [data.draw(caps) for _ in idx] if data.draw(st.booleans()) else None
+        thr = [data.draw(shares) for _ in idx] if data.draw(st.booleans()) else None
+        r = bank.step(
+            np.array([slots[i] for i in idx]), np.array(ys),
+            None if cap is None else np.array([np.nan if c is None else c for c in cap]),
+            None if thr is None else np.array([np.nan if t is None else t for t in thr]),
+        )  # fmt: skip
         for j, i in enumerate(idx):
             before = refs[i].allocation
-            pred, alloc = refs[i].step(ys[j])
+            pred, alloc = refs[i].step(
+                ys[j], None if cap is None else cap[j], None if thr is None else thr[j]
+            )
+            assert r.saturated[j] == refs[i].saturated
+            assert np.isclose(r.c[j], refs[i].c, rtol=1e-9, atol=1e-9)
             assert np.isclose(r.allocation_in_force[j], before, rtol=1e-9, atol=1e-9)
             assert np.isclose(r.prediction[j], pred, rtol=1e-9, atol=1e-9)
             assert np.isclose(r.allocation[j], alloc, rtol=1e-9, atol=1e-9)
@@ -96,7 +127,7 @@ def test_bank_equals_loop_of_single_filters(ps, data):
 
 
 @settings(max_examples=100, deadline=None)
-@given(params(), st.lists(usage, min_size=1, max_size=30))
+@given(params(PAPER_FILTERS), st.lists(usage, min_size=1, max_size=30))
 def test_mimo_with_one_domain_and_fixed_w_equals_siso(p, ys):
     # A window longer than the run keeps W = W0 (a fixed W) in both forms.
     p = FilterParams(**{**vars(p), "window": 1000})
@@ -110,7 +141,7 @@ def test_mimo_with_one_domain_and_fixed_w_equals_siso(p, ys):
 
 @settings(max_examples=200, deadline=None)
 @given(
-    st.sampled_from(FILTERS),
+    st.sampled_from(PAPER_FILTERS),
     st.floats(min_value=-100, max_value=400),
     st.floats(min_value=0.01, max_value=1000),
     usage,

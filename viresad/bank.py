@@ -6,6 +6,8 @@ One call per control interval follows Algorithm 1 for every domain at once:
   3. predict  x(k+1|k) = x(k|k), P(k+1|k) = P(k|k) + W(k)   (A = I)
   4. allocate a(k+1) by eq. (stoch4) (allocation.py)
 Before the first interval: x = x0, P = P0, x(1|0) = x0, P(1|0) = P0 + W0, a(1) from x0.
+Domains with `filter: adaptive` run their predictor through the same steps, with the
+saturation, censoring, V estimate, headroom and move limits of adaptive.py around them.
 """
 
 from __future__ import annotations
@@ -15,15 +17,17 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from viresad import adaptive as ad
 from viresad.allocation import allocate
 from viresad.filters import (
+    HINF,
     KIND_CODES,
     mimo_process_noise,
     mimo_update,
     siso_process_noise,
     siso_update,
 )
-from viresad.params import FilterParams
+from viresad.params import ADAPTIVE, FilterParams
 
 
 @dataclass(frozen=True)
@@ -34,17 +38,24 @@ class StepResult:
     prediction: np.ndarray  # x(k+1|k)
     allocation: np.ndarray  # a(k+1)
     gain: np.ndarray  # K(k) (the diagonal of K for MIMO groups)
+    c: np.ndarray  # the c of a(k+1) = x(k+1|k) / c: the configured one, or adaptive's
+    saturated: np.ndarray  # adaptive: usage was at the cap in force (censored); else False
 
 
 class SisoBank:
     """Independent SISO filters, one array element per slot; slots are reused after removal."""
 
-    _PARAM_FIELDS = ("p0", "w0", "v", "theta", "sigma", "c", "a_min", "a_max", "x0")
+    _PARAM_FIELDS = (
+        "p0", "w0", "v", "theta", "sigma", "c", "a_min", "a_max", "x0",
+        "target_exceedance", "c_min", "c_max", "saturation_margin", "throttle_threshold",
+        "saturation_growth", "max_drop",
+    )  # fmt: skip
 
     def __init__(self, capacity: int = 16) -> None:
         self._size = 0
         self._free: list[int] = []
-        self._tmax = 2
+        self._tmax = 2  # columns of z_hist: the longest window or v_window in use
+        self._emax = 1  # columns of r_hist: the longest error_window in use
         self._alloc_arrays(max(capacity, 1))
 
     def _alloc_arrays(self, cap: int) -> None:
@@ -53,6 +64,12 @@ class SisoBank:
         self.window = np.full(cap, 2, dtype=np.int64)
         self.clamp = np.zeros(cap, dtype=bool)
         self.floor = np.zeros(cap, dtype=bool)
+        self.adaptive = np.zeros(cap, dtype=bool)
+        self.estimate_v = np.zeros(cap, dtype=bool)
+        self.v_window = np.full(cap, 3, dtype=np.int64)
+        self.error_window = np.full(cap, 5, dtype=np.int64)
+        self.r_hist = np.full((cap, self._emax), np.nan)  # adaptive's r, newest first
+        self.c_used = np.zeros(cap)
         self.par = {name: f() for name in self._PARAM_FIELDS}
         self.x_post, self.p_post, self.x_prior, self.p_prior = f(), f(), f(), f()
         self.y_prev, self.alloc, self.gain = f(), f(), f()
@@ -61,15 +78,15 @@ class SisoBank:
         self.z_hist = np.zeros((cap, self._tmax))  # newest first
         self.in_use = np.zeros(cap, dtype=bool)
 
-    def _grow(self, cap: int, tmax: int) -> None:
+    def _grow(self, cap: int, tmax: int, emax: int) -> None:
         old = {k: v for k, v in vars(self).items() if isinstance(v, np.ndarray)}
         old_par = self.par
         n_old = len(self.kind)
-        self._tmax = tmax
+        self._tmax, self._emax = tmax, emax
         self._alloc_arrays(cap)
         for name, arr in old.items():
             new = getattr(self, name)
-            if name == "z_hist":
+            if arr.ndim == 2:  # the histories: more columns, the old ones first
                 new[:n_old, : arr.shape[1]] = arr
             else:
                 new[:n_old] = arr
@@ -88,13 +105,19 @@ class SisoBank:
             slot = self._size
             self._size += 1
         need_cap = max(self.capacity, 2 * self.capacity if slot >= self.capacity else 0)
-        need_t = max(self._tmax, params.window)
-        if need_cap != self.capacity or need_t != self._tmax:
-            self._grow(need_cap, need_t)
-        self.kind[slot] = KIND_CODES[params.filter]
+        is_adaptive = params.filter == ADAPTIVE
+        need_t = max(self._tmax, params.window, params.v_window if is_adaptive else 0)
+        need_e = max(self._emax, params.error_window if is_adaptive else 0)
+        if need_cap != self.capacity or need_t != self._tmax or need_e != self._emax:
+            self._grow(need_cap, need_t, need_e)
+        self.kind[slot] = KIND_CODES[params.predicting]
         self.window[slot] = params.window
         self.clamp[slot] = params.clamp_state
         self.floor[slot] = params.floor_at_usage
+        self.adaptive[slot] = is_adaptive
+        self.estimate_v[slot] = params.estimate_v
+        self.v_window[slot] = params.v_window
+        self.error_window[slot] = params.error_window
         for name in self._PARAM_FIELDS:
             self.par[name][slot] = (
                 params.initial_estimate if name == "x0" else getattr(params, name)
@@ -120,12 +143,26 @@ class SisoBank:
         self.z_hist[slot] = 0.0
         self.gain[slot] = 0.0
         self.y_prev[slot] = 0.0
+        self.r_hist[slot] = np.nan
+        self.c_used[slot] = p["c"][slot]
         self.alloc[slot] = allocate(
             p["x0"][slot], 0.0, p["c"][slot], p["a_min"][slot], p["a_max"][slot], False
         )
 
-    def step(self, slots: np.ndarray, y: np.ndarray) -> StepResult:
-        """Consume one interval's mean usage `y` for each slot in `slots` (distinct)."""
+    def step(
+        self,
+        slots: np.ndarray,
+        y: np.ndarray,
+        cap: np.ndarray | None = None,
+        throttled: np.ndarray | None = None,
+    ) -> StepResult:
+        """Consume one interval's mean usage `y` for each slot in `slots` (distinct).
+
+        `cap` is the cap in force during the interval (NaN where unknown or uncapped: the
+        bank's own allocation stands in, as in replay) and `throttled` the interval's
+        throttled share of CFS periods (NaN where the backend does not count it); only
+        adaptive domains read them.
+        """
         slots = np.asarray(slots, dtype=np.int64)
         y = np.asarray(y, dtype=float)
         m = len(slots)
@@ -139,43 +176,88 @@ class SisoBank:
         s: slice | np.ndarray = slice(0, m) if contiguous else slots
         p = {name: arr[s] for name, arr in self.par.items()}
         in_force = self.alloc[s].copy()
+        x_prior = self.x_prior[s]
+        adaptive = self.adaptive[s]
+        any_adaptive = bool(adaptive.any())
+        if any_adaptive:  # adaptive.py steps 1-2: a saturated domain's usage is a bound
+            cap_now = in_force if cap is None else np.asarray(cap, dtype=float)
+            cap_now = np.where(np.isfinite(cap_now), cap_now, in_force)
+            share = np.full(m, np.nan) if throttled is None else np.asarray(throttled, float)
+            sat = adaptive & ad.saturated(
+                y, cap_now, p["saturation_margin"], share, p["throttle_threshold"]
+            )
+            y_seen = np.where(sat, np.maximum(y, x_prior), y)
+        else:
+            sat = np.zeros(m, dtype=bool)
+            y_seen = y
 
         # 1. noise. A domain without a previous measurement shifts in z = 0 (its history is
         # all zeros after reset, and W = W0 until it has T differences, so this is inert).
         has_prev = self.has_prev[s]
         hist = self.z_hist[s]
-        z = np.where(has_prev, y - self.y_prev[s], 0.0)
+        z = np.where(has_prev, y_seen - self.y_prev[s], 0.0)
         hist[:, 1:] = hist[:, :-1]
         hist[:, 0] = z
         window = self.window[s]
-        short = np.flatnonzero(window < self._tmax)
-        if len(short):  # forget what just left a shorter window
-            hist[short, window[short]] = 0.0
         count = np.minimum(self.z_count[s] + has_prev, self._tmax)
+        longest = np.where(adaptive, np.maximum(window, self.v_window[s]), window)
+        short = np.flatnonzero(longest < self._tmax)
+        if len(short):  # forget what just left the longest window a domain uses
+            hist[short, longest[short]] = 0.0
         w = np.where(count >= window, siso_process_noise(hist, window), p["w0"])
+        v = p["v"]
+        if any_adaptive:  # adaptive.py step 3
+            v_hat = ad.robust_noise_variance(hist, count, self.v_window[s], v)
+            with np.errstate(all="ignore"):
+                hinf_cap = np.where(p["theta"] > 0, ad.HINF_V_SHARE / p["theta"], np.inf)
+            v_hat = np.where(self.kind[s] == HINF, np.maximum(v, np.minimum(v_hat, hinf_cap)),
+                             v_hat)  # fmt: skip
+            v = np.where(adaptive & self.estimate_v[s], v_hat, v)
 
-        # 2. update
+        # 2. update; a censored measurement teaches nothing: x >= what was seen, P stays.
         x, p_post, gain = siso_update(
-            self.kind[s], self.x_prior[s], self.p_prior[s], self.p_post[s], y,
-            p["v"], p["theta"], p["sigma"],
+            self.kind[s], x_prior, self.p_prior[s], self.p_post[s], y_seen,
+            v, p["theta"], p["sigma"],
         )  # fmt: skip
+        if any_adaptive:
+            x = np.where(sat, y_seen, x)
+            p_post = np.where(sat, self.p_prior[s], p_post)
+            gain = np.where(sat, 0.0, gain)
         x = np.where(self.clamp[s], np.clip(x, 0.0, p["a_max"]), x)
 
         # 3. predict (A = I) and 4. allocate
-        alloc = allocate(x, y, p["c"], p["a_min"], p["a_max"], self.floor[s])
+        c = p["c"]
+        if any_adaptive:  # adaptive.py step 4
+            r_hist = self.r_hist[s]
+            r_hist[:, 1:] = r_hist[:, :-1]
+            r_hist[:, 0] = ad.needed_c(x_prior, y, cap_now, sat, p["a_min"])
+            if not contiguous:
+                self.r_hist[s] = r_hist
+            c_adaptive = ad.choose_c(
+                r_hist, self.error_window[s], p["target_exceedance"], c, p["c_min"], p["c_max"]
+            )
+            c = np.where(adaptive, c_adaptive, c)
+        alloc = allocate(x, y, c, p["a_min"], p["a_max"], self.floor[s])
+        if any_adaptive:  # adaptive.py step 5
+            shaped = ad.shape_allocation(
+                alloc, cap_now, sat, p["saturation_growth"], p["max_drop"],
+                p["a_min"], p["a_max"],
+            )  # fmt: skip
+            alloc = np.where(adaptive, shaped, alloc)
 
         if not contiguous:
             self.z_hist[s] = hist
         self.z_count[s] = count
         self.has_prev[s] = True
-        self.y_prev[s] = y
+        self.y_prev[s] = y_seen
         self.x_post[s] = x
         self.p_post[s] = p_post
         self.x_prior[s] = x
         self.p_prior[s] = p_post + w
         self.gain[s] = gain
         self.alloc[s] = alloc
-        return StepResult(in_force, x, alloc, gain)
+        self.c_used[s] = c
+        return StepResult(in_force, x, alloc, gain, np.broadcast_to(c, (m,)).copy(), sat)
 
 
 class MimoGroup:
@@ -226,7 +308,10 @@ class MimoGroup:
         self.p_post = p_post
         self.p_prior = p_post + w
         self.gain = k
-        return StepResult(in_force, x.copy(), self.alloc.copy(), np.diag(k).copy())
+        return StepResult(
+            in_force, x.copy(), self.alloc.copy(), np.diag(k).copy(),
+            np.full(self.n, p.c), np.zeros(self.n, dtype=bool),
+        )  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -246,6 +331,13 @@ class BankStep:
     prediction: np.ndarray
     allocation: np.ndarray
     gain: np.ndarray
+    c: np.ndarray
+    saturated: np.ndarray
+
+    @classmethod
+    def empty(cls) -> BankStep:
+        e = np.zeros(0)
+        return cls((), e, e, e, e, e, e, np.zeros(0, dtype=bool))
 
 
 class DomainBank:
@@ -305,7 +397,14 @@ class DomainBank:
             return float(self._groups[g].alloc[i])
         return float(self._siso.alloc[self._slot[name]])
 
-    def step(self, names: Sequence[str], usage: np.ndarray) -> BankStep:
+    def step(
+        self,
+        names: Sequence[str],
+        usage: np.ndarray,
+        cap: np.ndarray | None = None,
+        throttled: np.ndarray | None = None,
+    ) -> BankStep:
+        """One interval; `cap` and `throttled` as in SisoBank.step (MIMO groups ignore them)."""
         usage = np.asarray(usage, dtype=float)
         siso_idx: list[int] = []
         grouped: dict[str, dict[int, int]] = {}
@@ -320,7 +419,11 @@ class DomainBank:
         parts = []
         if len(order):
             slots = np.fromiter((self._slot[names[i]] for i in order), np.int64, len(order))
-            parts.append((order, self._siso.step(slots, usage[order])))
+            parts.append((order, self._siso.step(
+                slots, usage[order],
+                None if cap is None else np.asarray(cap, dtype=float)[order],
+                None if throttled is None else np.asarray(throttled, dtype=float)[order],
+            )))  # fmt: skip
         for g, positions in grouped.items():
             group = self._groups[g]
             if len(positions) < group.n:
@@ -328,8 +431,7 @@ class DomainBank:
             idx = np.asarray([positions[j] for j in range(group.n)], dtype=np.int64)
             parts.append((idx, group.step(usage[idx])))
         if not parts:
-            empty = np.zeros(0)
-            return BankStep((), empty, empty, empty, empty, empty)
+            return BankStep.empty()
         idx = np.concatenate([i for i, _ in parts])
         cat = lambda attr: np.concatenate([getattr(r, attr) for _, r in parts])  # noqa: E731
         return BankStep(
@@ -339,4 +441,6 @@ class DomainBank:
             cat("prediction"),
             cat("allocation"),
             cat("gain"),
+            cat("c"),
+            cat("saturated"),
         )

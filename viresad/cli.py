@@ -10,8 +10,14 @@ from dataclasses import replace
 
 from viresad import __version__
 from viresad.bank import GroupSpec
-from viresad.config import GROUP_DEFAULT_THETA, Config, ConfigError, load
-from viresad.params import FILTERS, FilterParams
+from viresad.config import (
+    ADAPTIVE_GROUP_MESSAGE,
+    GROUP_DEFAULT_THETA,
+    Config,
+    ConfigError,
+    load,
+)
+from viresad.params import ADAPTIVE, FILTERS, FilterParams
 from viresad.replay import ORACLE, format_table, replay, summarize, write_runs_csv
 from viresad.trace import TraceError, read_trace
 
@@ -56,6 +62,15 @@ def _parser() -> argparse.ArgumentParser:
         ("--a-min", float, "minimum allocation, %% of one pCPU"),
         ("--a-max", float, "maximum allocation, %% of one pCPU"),
         ("--x0", float, "initial estimate (default a_max)"),
+        ("--predictor", str, "adaptive: the paper's filter that predicts (default kalman)"),
+        ("--target-exceedance", float, "adaptive: wanted share of intervals at the cap"),
+        ("--error-window", int, "adaptive: intervals of errors behind the choice of c"),
+        ("--v-window", int, "adaptive: intervals of differences behind the V estimate"),
+        ("--c-min", float, "adaptive: smallest c (most headroom)"),
+        ("--c-max", float, "adaptive: largest c (least headroom)"),
+        ("--saturation-margin", float, "adaptive: usage >= (1 - margin) cap is saturated"),
+        ("--saturation-growth", float, "adaptive: a saturated cap grows at least this much"),
+        ("--max-drop", float, "adaptive: largest fall of a cap per interval (fraction)"),
     ):
         rp.add_argument(flag, type=kind, help=what)
     rp.add_argument(
@@ -69,6 +84,12 @@ def _parser() -> argparse.ArgumentParser:
         action=argparse.BooleanOptionalAction,
         default=None,
         help="never allocate below the usage just measured (default off)",
+    )
+    rp.add_argument(
+        "--estimate-v",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="adaptive: estimate V from the recent spread of usage (default on)",
     )
     rp.add_argument(
         "--group",
@@ -109,7 +130,9 @@ def _parser() -> argparse.ArgumentParser:
 
 
 _FLAG_PARAMS = ("theta", "sigma", "c", "window", "p0", "w0", "v", "a_min", "a_max", "x0",
-                "clamp_state", "floor_at_usage")  # fmt: skip
+                "clamp_state", "floor_at_usage", "predictor", "target_exceedance",
+                "error_window", "v_window", "c_min", "c_max", "saturation_margin",
+                "saturation_growth", "max_drop", "estimate_v")  # fmt: skip
 
 
 def _replay_plan(args: argparse.Namespace, config: Config) -> tuple[list[str], Config]:
@@ -152,6 +175,8 @@ def _replay_plan(args: argparse.Namespace, config: Config) -> tuple[list[str], C
             for name, message in candidate.problems():
                 flag = f"--{name.replace('_', '-')}" if name in overrides else name
                 raise UsageError(f"{what}: {flag} {message}")
+            if what.startswith("group") and candidate.filter == ADAPTIVE:
+                raise UsageError(f"{what}: {ADAPTIVE_GROUP_MESSAGE}")
     plan = replace(config, controller=controller, domains=domains, groups=tuple(groups))
     return filters, plan
 

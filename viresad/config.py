@@ -18,7 +18,7 @@ from typing import Any
 import yaml
 
 from viresad.bank import GroupSpec
-from viresad.params import FilterParams
+from viresad.params import ADAPTIVE, FilterParams
 
 BACKENDS = ("xen", "fake", "cgroup")
 ON_EXIT = ("leave", "restore", "uncap")
@@ -295,6 +295,9 @@ def _looks_numeric(text: str) -> bool:
 
 
 FILTER_KEYS = tuple(f.name for f in fields(FilterParams))
+ADAPTIVE_GROUP_MESSAGE = (
+    "filter adaptive is per domain (SISO) only; give a MIMO group one of the paper's filters"
+)
 
 
 def _filter_params(
@@ -501,6 +504,8 @@ def build(data: Any, source: str, marks: dict[Path_, tuple[int, int]] | None = N
                     chk.err((*p, "domains"), f"{d!r} is excluded")
             base = controller if "theta" in sec else replace(controller, theta=GROUP_DEFAULT_THETA)
             params = _filter_params(chk, {k: v for k, v in sec.items() if k != "domains"}, p, base)
+            if params.filter == ADAPTIVE:
+                chk.err((*p, "filter") if "filter" in sec else p, ADAPTIVE_GROUP_MESSAGE)
             groups.append(GroupSpec(gname, tuple(members), params))
     out["groups"] = tuple(groups)
 

@@ -80,14 +80,22 @@ class OracleEstimator:
     def __init__(self, backend: FakeBackend, config: Config, clock: ManualClock) -> None:
         self._backend, self._config, self._clock = backend, config, clock
 
-    def step(self, names: Sequence[str], usage: np.ndarray) -> BankStep:
+    def step(
+        self,
+        names: Sequence[str],
+        usage: np.ndarray,
+        cap: np.ndarray | None = None,
+        throttled: np.ndarray | None = None,
+    ) -> BankStep:
         now = self._clock.now()
         nxt = np.array([
             self._backend.true_demand_pct(n, now, now + self._config.interval) for n in names
         ])  # fmt: skip
         p = self._config.controller
         alloc = allocate(nxt, usage, p.c, p.a_min, p.a_max, p.floor_at_usage)
-        return BankStep(tuple(names), usage, alloc, nxt, alloc, np.ones(len(names)))
+        n = len(names)
+        return BankStep(tuple(names), usage, alloc, nxt, alloc, np.ones(n), np.full(n, p.c),
+                        np.zeros(n, dtype=bool))  # fmt: skip
 
     def remove(self, name: str) -> None:
         pass

@@ -23,6 +23,7 @@ from viresad.bank import BankStep, DomainBank
 from viresad.clock import Clock
 from viresad.config import Config
 from viresad.metrics import DomainStatus, Metrics, Snapshot
+from viresad.params import ADAPTIVE
 
 log = logging.getLogger("viresad.loop")
 
@@ -39,7 +40,13 @@ RESTART_KEYS = ("backend", "xen", "fake", "sample_period", "interval", "metrics"
 class Estimator(Protocol):
     """What the loop needs from the filters: the DomainBank, or an experiment's oracle."""
 
-    def step(self, names: Sequence[str], usage: np.ndarray) -> BankStep: ...
+    def step(
+        self,
+        names: Sequence[str],
+        usage: np.ndarray,
+        cap: np.ndarray | None = None,
+        throttled: np.ndarray | None = None,
+    ) -> BankStep: ...
 
     def remove(self, name: str) -> None: ...
 
@@ -80,6 +87,7 @@ class ControlLoop:
         self._written: set[DomainRef] = set()
         self.initial_caps: dict[DomainRef, int] = {}
         self._status: dict[str, DomainStatus] = {}
+        self._throttle_seen: dict[DomainRef, tuple[int, int, float]] = {}
         self._error_logged_at: dict[tuple[str, str], float] = {}
         self._stop = threading.Event()  # set by run()'s caller; ends a long write phase
         self._started = False
@@ -190,7 +198,12 @@ class ControlLoop:
         self.interval_index += 1
         names = [n for n in self._count if n in self._identity]
         usage = np.array([self._sum[n] / self._count[n] for n in names])
-        step = self._bank.step(names, usage) if names else None
+        throttling = self.backend.throttling() if hasattr(self.backend, "throttling") else {}
+        step = None
+        if names:
+            refs = [self._identity[n].ref for n in names]
+            step = self._bank.step(names, usage, self._caps_pct(refs),
+                                   self._throttled_share(refs, throttling))  # fmt: skip
         caps_ok = True
         if step is not None:
             pending: list[tuple[float, DomainInfo, int]] = []
@@ -213,7 +226,6 @@ class ControlLoop:
                     rise = float("inf") if current is None else cap - current
                     pending.append((rise, info, cap))
             caps_ok &= self._write_caps(pending)
-            throttling = self.backend.throttling() if hasattr(self.backend, "throttling") else {}
             for i, name in enumerate(step.names):
                 info = self._identity[name]
                 rt = None
@@ -225,6 +237,8 @@ class ControlLoop:
                     usage_pct=float(step.usage[i]), prediction_pct=float(step.prediction[i]),
                     cap_pct=self._cap_in_force.get(info.ref, 0), gain=float(step.gain[i]),
                     response_time_s=rt, throttling=_counters(throttling.get(info.ref)),
+                    c=float(step.c[i]),
+                    saturated=bool(step.saturated[i]) if filters[i] == ADAPTIVE else None,
                 )  # fmt: skip
         self._clear_interval()
         snapshot = Snapshot(
@@ -241,6 +255,22 @@ class ControlLoop:
         self.metrics.last_control.set(time.time())
         self._log_interval(snapshot, len(names), duration)
         return snapshot
+
+    def _caps_pct(self, refs: Sequence[DomainRef]) -> np.ndarray:
+        """The cap in force over the interval just measured; NaN when unknown or uncapped."""
+        caps = (self._cap_in_force.get(r) for r in refs)
+        return np.array([c if c else np.nan for c in caps], dtype=float)
+
+    def _throttled_share(self, refs: Sequence[DomainRef], now: dict) -> np.ndarray:
+        """Per domain, the share of CFS periods throttled since the last interval (NaN where
+        the backend does not count throttling, or for a domain's first interval)."""
+        share = np.full(len(refs), np.nan)
+        for i, ref in enumerate(refs):
+            current, before = _counters(now.get(ref)), self._throttle_seen.get(ref)
+            if current is not None and before is not None and current[0] > before[0]:
+                share[i] = (current[1] - before[1]) / (current[0] - before[0])
+        self._throttle_seen = {r: c for r, t in now.items() if (c := _counters(t)) is not None}
+        return share
 
     def _clear_interval(self) -> None:
         for acc in (self._sum, self._count, self._rt_sum, self._rt_count):

@@ -39,6 +39,8 @@ class DomainStatus:
     response_time_s: float | None = None  # the fake backend's model only
     # CFS bandwidth counters, cumulative (cgroup backend only): periods, throttled, seconds
     throttling: tuple[int, int, float] | None = None
+    c: float | None = None  # of allocation = prediction / c (adaptive: chosen per interval)
+    saturated: bool | None = None  # adaptive only: usage was at the cap in force
 
 
 @dataclass(frozen=True)
@@ -85,6 +87,18 @@ class _SnapshotCollector(Collector):
                 labels=["domain", "domid", "filter"],
             ),
         }
+        c = GaugeMetricFamily(
+            "viresad_domain_utilisation_target_ratio",
+            "c of allocation = prediction / c for the next interval (adaptive: chosen from "
+            "recent prediction errors).",
+            labels=["domain"],
+        )
+        sat = GaugeMetricFamily(
+            "viresad_domain_saturated",
+            "1 when the domain's usage was at its cap in force in the last interval "
+            "(filter adaptive only: its usage is then a lower bound on demand).",
+            labels=["domain"],
+        )
         rt = GaugeMetricFamily(
             "viresad_domain_response_time_seconds",
             "Modelled mean response time over the last interval (fake backend only).",
@@ -117,7 +131,12 @@ class _SnapshotCollector(Collector):
             fams["info"].add_metric([d.name, str(d.domid), d.filter], 1.0)
             if d.response_time_s is not None:
                 rt.add_metric([d.name], d.response_time_s)
+            if d.c is not None:
+                c.add_metric([d.name], d.c)
+            if d.saturated is not None:
+                sat.add_metric([d.name], 1.0 if d.saturated else 0.0)
         yield from fams.values()
+        yield from (f for f in (c, sat) if f.samples)
         if rt.samples:
             yield rt
         yield from (f for f in thr.values() if f.samples)

@@ -6,7 +6,9 @@ import math
 from dataclasses import dataclass, fields, replace
 from typing import Any
 
-FILTERS = ("kalman", "hinf", "mcckf", "last")
+PAPER_FILTERS = ("kalman", "hinf", "mcckf", "last")
+ADAPTIVE = "adaptive"
+FILTERS = (*PAPER_FILTERS, ADAPTIVE)
 
 
 @dataclass(frozen=True)
@@ -31,6 +33,23 @@ class FilterParams:
     x0: float | None = None  # initial estimate; None means a_max (first allocation = a_max)
     clamp_state: bool = True  # keep the posterior estimate in [0, a_max] (the model's x range)
     floor_at_usage: bool = False  # never allocate below the usage just measured (authors' code)
+    # --- filter: adaptive only (viresad's controller, adaptive.py; ignored by the others) ---
+    predictor: str = "kalman"  # the paper's filter that predicts; adaptive sets c around it
+    estimate_v: bool = True  # V from the recent spread of usage (robust), never below `v`
+    v_window: int = 24  # intervals of differences behind the V estimate
+    target_exceedance: float = 0.05  # wanted fraction of intervals whose usage hits the cap
+    error_window: int = 24  # intervals of prediction errors behind the choice of c
+    c_min: float = 0.5  # most headroom: allocation <= prediction / c_min
+    c_max: float = 0.85  # least headroom: allocation >= prediction / c_max
+    saturation_margin: float = 0.02  # usage >= (1 - margin) * cap counts as saturated
+    throttle_threshold: float = 0.05  # cgroup: throttled share of CFS periods => saturated
+    saturation_growth: float = 1.5  # a saturated domain's next cap >= growth * cap in force
+    max_drop: float = 0.5  # a cap falls by at most this fraction per interval
+
+    @property
+    def predicting(self) -> str:
+        """The paper's filter that runs the prediction (itself, or adaptive's predictor)."""
+        return self.predictor if self.filter == ADAPTIVE else self.filter
 
     @property
     def initial_estimate(self) -> float:
@@ -50,13 +69,18 @@ class FilterParams:
 
         if self.filter not in FILTERS:
             out.append(("filter", f"must be one of {', '.join(FILTERS)}, got {self.filter!r}"))
+        if self.predictor not in PAPER_FILTERS:
+            out.append((
+                "predictor",
+                f"must be one of {', '.join(PAPER_FILTERS)}, got {self.predictor!r}",
+            ))  # fmt: skip
         for name in ("p0", "v", "sigma", "a_min", "a_max"):
             positive(name)
         if not (math.isfinite(self.w0) and self.w0 >= 0):
             out.append(("w0", f"must be a finite number >= 0, got {self.w0!r}"))
         if not (math.isfinite(self.theta) and self.theta >= 0):
             out.append(("theta", f"must be a finite number >= 0, got {self.theta!r}"))
-        elif self.filter == "hinf" and self.v > 0 and self.theta >= 1.0 / self.v:
+        elif self.predicting == "hinf" and self.v > 0 and self.theta >= 1.0 / self.v:
             # Condition (condition): I - theta P + P/V > 0 for every P needs theta < 1/V.
             out.append(("theta", f"must be < 1/v = {1.0 / self.v:g} for hinf, got {self.theta!r}"))
         if not (math.isfinite(self.c) and 0 < self.c <= 1):
@@ -69,9 +93,38 @@ class FilterParams:
             math.isfinite(self.x0) and 0 <= self.x0 <= max(self.a_max, 0)
         ):
             out.append(("x0", f"must be in [0, a_max = {self.a_max:g}], got {self.x0!r}"))
-        for name in ("clamp_state", "floor_at_usage"):
+        out += self._adaptive_problems()
+        for name in ("clamp_state", "floor_at_usage", "estimate_v"):
             if not isinstance(getattr(self, name), bool):
                 out.append((name, f"must be true or false, got {getattr(self, name)!r}"))
+        return out
+
+    def _adaptive_problems(self) -> list[tuple[str, str]]:
+        out: list[tuple[str, str]] = []
+
+        def in_range(name: str, lo: float, hi: float, lo_open: bool, hi_open: bool) -> None:
+            value = getattr(self, name)
+            ok = isinstance(value, int | float) and not isinstance(value, bool)
+            ok = ok and math.isfinite(value)
+            ok = ok and (value > lo if lo_open else value >= lo)
+            ok = ok and (value < hi if hi_open else value <= hi)
+            if not ok:
+                left, right = "(" if lo_open else "[", ")" if hi_open else "]"
+                out.append((name, f"must be in {left}{lo:g}, {hi:g}{right}, got {value!r}"))
+
+        in_range("target_exceedance", 0.0, 0.5, True, False)
+        in_range("c_min", 0.0, 1.0, True, False)
+        in_range("c_max", 0.0, 1.0, True, False)
+        in_range("saturation_margin", 0.0, 0.5, False, True)
+        in_range("throttle_threshold", 0.0, 1.0, True, False)
+        in_range("saturation_growth", 1.0, 10.0, False, False)
+        in_range("max_drop", 0.0, 1.0, True, False)
+        if not out and self.c_min > self.c_max:
+            out.append(("c_min", f"must be <= c_max ({self.c_max:g}), got {self.c_min:g}"))
+        for name, lowest in (("v_window", 3), ("error_window", 5)):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < lowest:
+                out.append((name, f"must be an integer >= {lowest}, got {value!r}"))
         return out
 
 
