@@ -85,7 +85,7 @@ def run_one(h: rx.Host, filt: str, base: int, high: int, lead_s: float) -> list[
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--filters", default="kalman,hinf,mcckf,last")
+    ap.add_argument("--filters", default="kalman,hinf,mcckf,last,adaptive")
     ap.add_argument("--scheduler", default="credit2", choices=["credit2", "credit"])
     ap.add_argument("--base", type=int, default=35)
     ap.add_argument("--high", type=int, default=60)

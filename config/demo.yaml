@@ -1,6 +1,6 @@
 # viresad on a simulated host: no Xen needed. `viresad --config config/demo.yaml`
 # Two guests follow the paper's workload WL1 (700 clients, +500 during samples 10-25 and
-# 30-45), a third a sine; the simulated clock runs 5x faster than real time, so a control
+# 30-45), a third a sine under `filter: adaptive`; the simulated clock runs 5x faster than real time, so a control
 # interval (5 simulated seconds) passes every second.
 backend: fake
 fake:
@@ -24,6 +24,6 @@ controller:
   a_min: 20
   a_max: 100
 domains:
-  batch: {a_max: 200}
+  batch: {a_max: 200, filter: adaptive}   # viresad's own controller, next to the paper's
 metrics:
   listen: "127.0.0.1:9717"

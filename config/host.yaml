@@ -12,7 +12,7 @@ interval: 5                   # seconds per control step (a multiple of sample_p
 
 # Defaults for every guest (the paper's values).
 controller:
-  filter: mcckf               # kalman | hinf | mcckf | last
+  filter: mcckf               # kalman | hinf | mcckf | last | adaptive (README)
   p0: 10                      # initial error covariance, %^2
   w0: 4                       # process noise until `window` intervals exist, %^2
   v: 1                        # measurement noise, %^2
@@ -24,6 +24,18 @@ controller:
   a_max: 100                  # never cap above this (and never above 100 x max vCPUs)
   clamp_state: true           # keep the estimate within [0, a_max]
   floor_at_usage: false       # true: never cap below the usage just measured
+  # filter: adaptive only (viresad's controller; README "viresad's own controller")
+  predictor: kalman           # the paper's filter that predicts
+  target_exceedance: 0.05     # wanted share of intervals whose usage reaches the cap
+  error_window: 24            # intervals of prediction errors behind the choice of c
+  c_min: 0.5                  # c is chosen in [c_min, c_max]
+  c_max: 0.85
+  estimate_v: true            # V from the recent spread of usage (never below v)
+  v_window: 24
+  saturation_margin: 0.02     # usage >= 98 % of the cap: saturated (demand unknown)
+  throttle_threshold: 0.05    # cgroup backend: this share of CFS periods throttled
+  saturation_growth: 1.5      # a saturated guest's next cap >= 1.5 x its cap
+  max_drop: 0.5               # a cap falls by at most half per interval
 
 # Per-guest overrides, by xl domain name.
 domains: {}

@@ -1,6 +1,6 @@
 #!/bin/busybox sh
 # PID 1 of a test guest: burns CPU on a schedule read from the kernel command line.
-#   duty=PCT                     demand from the start (default 100), period 500 ms
+#   duty=PCT                     demand from the start (default 100), work-conserving
 #   at=PCT@SEC[,PCT@SEC...]      switch to PCT at SEC seconds (ascending)
 #   step=PCT@SEC                 the same, one switch
 #   t0=EPOCH                     SEC counts from this Unix time (Xen's wallclock) instead of
@@ -15,16 +15,30 @@ read U _ </proc/uptime; U=${U%.*}
 OFF=0; [ -n "$T0" ] && OFF=$(( $(date +%s) - U - T0 ))   # elapsed = uptime + OFF
 echo "GUEST UP: duty $D% at '$SCHED' t0 '$T0' offset $OFF; cmdline: $(cat /proc/cmdline)"
 SCHED=$(echo "$SCHED" | tr ',' ' ')
-# one busy process, paused and resumed: no process start per period
+# Work-conserving demand: the schedule owes D % of a CPU per unit of wall time; one busy
+# process runs while the CPU it has had (utime + stime, USER_HZ = 100) is behind what is
+# owed, and is paused once it has caught up. Under a cap the debt carries over, as a request
+# queue does, bounded at MAXDEBT (5 s of work). Units of OWED/DONE: 1/100 of a tick.
+MAXDEBT=50000
 yes >/dev/null & P=$!
+kill -STOP $P; RUN=0
+cs() { read U _ </proc/uptime; NOW=$(( ${U%.*} * 100 + 1${U#*.} - 100 )); }  # no octal
+cs; LAST=$NOW; OWED=0
 while :; do
+  cs
   if [ -n "$SCHED" ]; then
-    read U _ </proc/uptime; E=$(( ${U%.*} + OFF ))
+    E=$(( NOW / 100 + OFF ))
     set -- $SCHED
     while [ $# -gt 0 ] && [ "$E" -ge "${1#*@}" ]; do D=${1%@*}; shift; echo "GUEST duty $D% at $E s"; done
     SCHED="$*"
   fi
-  if [ "$D" -ge 100 ]; then kill -CONT $P; sleep 1; continue; fi
-  if [ "$D" -le 0 ]; then kill -STOP $P; sleep 1; continue; fi
-  kill -CONT $P; usleep $((D * 5000)); kill -STOP $P; usleep $(((100 - D) * 5000))
+  OWED=$(( OWED + D * (NOW - LAST) )); LAST=$NOW
+  read -r ST </proc/$P/stat; set -- $ST; DONE=$(( (${14} + ${15}) * 100 ))
+  [ $(( OWED - DONE )) -gt $MAXDEBT ] && OWED=$(( DONE + MAXDEBT ))
+  if [ $OWED -gt $DONE ]; then
+    [ $RUN = 1 ] || { kill -CONT $P; RUN=1; }
+  else
+    [ $RUN = 0 ] || { kill -STOP $P; RUN=0; }
+  fi
+  usleep 100000
 done

@@ -181,13 +181,6 @@ def test_steady_guests_converge_to_usage_over_c(scenario):
         assert abs(xl[name] * C - expected_cap(u) * C) <= TOL, (name, u, xl[name])
 
 
-@pytest.mark.xfail(
-    strict=False,
-    reason=(
-        "guest-init.sh's duty cycle is not work-conserving: a capped guest uses ~cap x duty, so "
-        "cap = usage / c ratchets down and a step is followed only part way (realxen/README.md)"
-    ),
-)
 def test_step_up_raises_cap_within_a_few_intervals(scenario):
     rows, ts = scenario["rows"], scenario["late_step_t"]
     before = [

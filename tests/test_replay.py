@@ -146,3 +146,31 @@ def test_out_to_a_device_is_written_in_place_not_replaced(tmp_path):
     reader.join(10)
     assert got and got[0].startswith("time,domain,usage,prediction,allocation")
     assert stat.S_ISFIFO(fifo.stat().st_mode)  # still a FIFO, not a regular file
+
+
+def test_adaptive_in_replay_flags_and_refusals(capsys):
+    assert main(["replay", str(TRACE), "--compare", "kalman,adaptive", "--format", "json"]) == 0
+    by = {f["filter"]: f for f in json.loads(capsys.readouterr().out)["filters"]}
+    assert set(by) == {"kalman", "adaptive"}
+    assert by["adaptive"]["mean_allocation_pct"] != by["kalman"]["mean_allocation_pct"]
+
+    def mean_allocation(target: str) -> float:
+        args = ["replay", str(TRACE), "--filter", "adaptive", "--target-exceedance", target]
+        assert main([*args, "--format", "json"]) == 0
+        return json.loads(capsys.readouterr().out)["filters"][0]["mean_allocation_pct"]
+
+    assert mean_allocation("0.3") < mean_allocation("0.01")
+    assert main(["replay", str(TRACE), "--filter", "adaptive", "--c-min", "2"]) == 2
+    assert "--c-min must be in (0, 1]" in capsys.readouterr().err
+    assert main(["replay", str(TRACE), "--compare", "adaptive", "--group", "app=web,db"]) == 2
+    assert "per domain (SISO) only" in capsys.readouterr().err
+
+
+def test_adaptive_on_real_traces_cuts_the_shortfall(shared_dir):
+    """The README's claim, on the three RUBiS runs together: less shortfall than Kalman."""
+    total = {"kalman": 0.0, "adaptive": 0.0}
+    for path in sorted((shared_dir / "data" / "viresa-rubis").glob("*.csv")):
+        trace = read_trace(path)
+        for f in total:
+            total[f] += summarize(trace, replay(trace, f, lambda _: FilterParams())).shortfall
+    assert total["adaptive"] < 0.8 * total["kalman"]
