@@ -297,6 +297,13 @@ class Host:
         )
         self._daemons[tag] = int(res.stdout.split()[-1])
 
+    def reload_daemon(self, config_yaml: str, tag: str = "viresad") -> None:
+        """Replace the daemon's config file (rename: never half-written) and SIGHUP it."""
+        tmp = self.share / f".{tag}.yaml.new"
+        tmp.write_text(config_yaml)
+        os.replace(tmp, self.share / f"{tag}.yaml")
+        self.run(f"kill -HUP {self._daemons[tag]}")
+
     def daemon_alive(self, tag: str = "viresad") -> bool:
         pid = self._daemons.get(tag)
         return pid is not None and self.run(f"kill -0 {pid}", check=False).rc == 0

@@ -120,6 +120,19 @@ def test_excluded_and_dry_run():
     )
 
 
+def test_reload_out_of_dry_run_writes_the_caps_it_had_only_computed():
+    """The would-be caps of a dry run were never written: leaving it must write them."""
+    loop, be, clock = make(build({"dry_run": True, "controller": {"filter": "last"}}, "t"))
+    web = be.add("web", 3, 40.0)
+    loop.start()
+    assert interval(loop, clock, 4).domains[0].cap_pct == 50
+    assert be.calls == []
+    loop.apply_config(build({"controller": {"filter": "last"}}, "t"))
+    interval(loop, clock, 2)  # filters restart at a_max, then usage / c = 50 again
+    assert be.caps[web] == 50
+    assert ("set", web, 50) in be.calls
+
+
 def test_missing_measurement_keeps_cap_and_filter_state():
     loop, be, clock = make()
     web = be.add("web", 3, 40.0)

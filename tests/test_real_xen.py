@@ -9,9 +9,9 @@ production (`python3 -m viresad --config ...`, real /usr/sbin/xl and /usr/sbin/x
 One boot per scheduler runs one scenario (the `scenario` fixture); the tests check it:
   guests: steady (duty 30, pre-capped at 90 by hand), mid (duty 50, destroyed mid-run),
           excl (duty 20, in `exclude`), late (created mid-run at duty 15, steps to 60)
-  1. credit2 only: dry run for a few intervals (nothing may be written)
-  2. the daemon (on_exit: restore) for ~2.5 minutes, recorder on
-  3. SIGTERM: the caps found at start are put back
+  1. the daemon (on_exit: restore) for ~2.5 minutes, recorder on; on the credit2 host it
+     starts with dry_run: true (nothing may be written) and a SIGHUP reload turns it off
+  2. SIGTERM: the caps found at start are put back
 """
 
 from __future__ import annotations
@@ -74,6 +74,15 @@ def wait_for_metrics(h: rx.Host, names: set[str], timeout: float = 420) -> dict[
     pytest.fail(f"daemon did not export caps for {sorted(names)}:\n{h.daemon_log()[-3000:]}")
 
 
+def wait_for_log(h: rx.Host, text: str, timeout: float = 120) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if text in h.daemon_log():
+            return
+        time.sleep(1)
+    pytest.fail(f"daemon log never showed {text!r}:\n{h.daemon_log()[-3000:]}")
+
+
 def consistent_snapshot(h: rx.Host) -> tuple[dict[str, int], dict[str, int]]:
     """(caps from /metrics in percent, caps from xl) taken with no write in between."""
     for _ in range(5):
@@ -106,22 +115,20 @@ def run_scenario(h: rx.Host) -> dict:
     h.set_cap("steady", PRECAP)
     res["caps_before"] = h.caps()
 
-    if h.scheduler == "credit2":
-        h.start_recorder("dry")
-        h.start_daemon(config(dry_run=True), tag="viresad")
-        wait_for_metrics(h, {"steady", "mid"})
-        h.sleep(2 * INTERVAL)
-        res["dry_metrics"] = h.metrics()
-        h.stop_daemon()
-        res["dry_rows"] = h.stop_recorder("dry")
-        res["dry_caps_after"] = h.caps()
-        res["dry_log"] = h.daemon_log()
-
     h.start_recorder("rec")
     t = time.monotonic()
-    h.start_daemon(config(), tag="viresad")
+    dry = h.scheduler == "credit2"  # one host is enough: dry_run is scheduler-independent
+    h.start_daemon(config(dry_run=dry), tag="viresad")
     wait_for_metrics(h, {"steady", "mid"})
     res["daemon_up_s"] = time.monotonic() - t
+    if dry:  # a few intervals dry, then SIGHUP into the real run (one daemon start fewer)
+        res["dry_start_t"] = h.now()
+        h.sleep(2 * INTERVAL)
+        res["dry_metrics"] = h.metrics()
+        res["dry_caps_after"] = h.caps()
+        res["dry_end_t"] = h.now()
+        h.reload_daemon(config(), tag="viresad")
+        wait_for_log(h, "reloaded")
     h.sleep(4 * INTERVAL)  # converge (Dom0's clock: see rx.Host.now)
     res["snap_a"] = consistent_snapshot(h)
     res["snap_a_t"] = h.now()
@@ -137,6 +144,8 @@ def run_scenario(h: rx.Host) -> dict:
     res["snap_b_t"] = h.now()
     res["stop_s"] = h.stop_daemon()
     res["rows"] = h.stop_recorder("rec")
+    if dry:
+        res["dry_rows"] = window(res["rows"], res["dry_start_t"], res["dry_end_t"])
     res["caps_after"] = h.caps()
     res["log"] = h.daemon_log()
     return res
@@ -204,7 +213,7 @@ def test_step_up_raises_cap_within_a_few_intervals(scenario):
 
 
 def test_domain0_and_excluded_guest_never_capped(scenario):
-    rows = scenario["rows"] + scenario.get("dry_rows", [])
+    rows = scenario["rows"]  # the dry run, where there is one, included
     assert rows
     for r in (r for r in rows if "caps" in r):
         assert r["caps"].get("Domain-0") == 0, r

@@ -174,3 +174,14 @@ def test_adaptive_on_real_traces_cuts_the_shortfall(shared_dir):
         for f in total:
             total[f] += summarize(trace, replay(trace, f, lambda _: FilterParams())).shortfall
     assert total["adaptive"] < 0.8 * total["kalman"]
+
+
+def test_ctrl_c_exits_130_without_a_traceback(monkeypatch, capsys):
+    import viresad.cli as cli
+
+    def interrupted(args):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(cli, "_run_replay", interrupted)
+    assert main(["replay", str(TRACE)]) == 130
+    assert capsys.readouterr().err == "viresad: interrupted\n"

@@ -69,7 +69,6 @@ class SisoBank:
         self.v_window = np.full(cap, 3, dtype=np.int64)
         self.error_window = np.full(cap, 5, dtype=np.int64)
         self.r_hist = np.full((cap, self._emax), np.nan)  # adaptive's r, newest first
-        self.c_used = np.zeros(cap)
         self.par = {name: f() for name in self._PARAM_FIELDS}
         self.x_post, self.p_post, self.x_prior, self.p_prior = f(), f(), f(), f()
         self.y_prev, self.alloc, self.gain = f(), f(), f()
@@ -144,7 +143,6 @@ class SisoBank:
         self.gain[slot] = 0.0
         self.y_prev[slot] = 0.0
         self.r_hist[slot] = np.nan
-        self.c_used[slot] = p["c"][slot]
         self.alloc[slot] = allocate(
             p["x0"][slot], 0.0, p["c"][slot], p["a_min"][slot], p["a_max"][slot], False
         )
@@ -256,7 +254,6 @@ class SisoBank:
         self.p_prior[s] = p_post + w
         self.gain[s] = gain
         self.alloc[s] = alloc
-        self.c_used[s] = c
         return StepResult(in_force, x, alloc, gain, np.broadcast_to(c, (m,)).copy(), sat)
 
 

@@ -22,6 +22,7 @@ from viresad.replay import ORACLE, format_table, replay, summarize, write_runs_c
 from viresad.trace import TraceError, read_trace
 
 EXIT_USAGE = 2
+EXIT_INTERRUPTED = 130  # 128 + SIGINT, as shells report it
 
 
 class UsageError(Exception):
@@ -273,6 +274,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except OSError as exc:
         print(f"viresad: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
+    except KeyboardInterrupt:  # Ctrl-C in replay or experiment (the daemon handles SIGINT)
+        print("viresad: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
 
 
 if __name__ == "__main__":

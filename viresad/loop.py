@@ -118,8 +118,15 @@ class ControlLoop:
             if getattr(new, key) != getattr(self.config, key):
                 log.warning("reload: %s changed; restart viresad to apply it", key)
                 kept[key] = getattr(self.config, key)
+        leaving_dry_run = self.config.dry_run and not new.dry_run
         self.config = replace(new, **kept)
         self._bank = self._make_estimator(self.config)
+        if leaving_dry_run:  # the dry run's would-be caps were never written: read the real
+            self._cap_in_force = {}
+            try:
+                self._cap_in_force.update(self.backend.read_caps())
+            except BackendError as err:  # unknown caps are written at the next interval
+                self._backend_error(err)
         for name in list(self._identity):
             if not self._controllable(name, self._identity[name].ref.domid):
                 self._forget(name)
