@@ -33,7 +33,7 @@ controller:
   estimate_v: true            # V from the recent spread of usage (never below v)
   v_window: 24
   saturation_margin: 0.02     # usage >= 98 % of the cap: saturated (demand unknown)
-  throttle_threshold: 0.05    # cgroup backend: this share of CFS periods throttled
+  throttle_threshold: 0.5     # cgroup backend: this share of CFS periods throttled
   saturation_growth: 1.5      # a saturated guest's next cap >= 1.5 x its cap
   max_drop: 0.5               # a cap falls by at most half per interval
 
