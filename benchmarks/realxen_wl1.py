@@ -83,6 +83,23 @@ def run_one(h: rx.Host, filt: str, base: int, high: int, lead_s: float) -> list[
     return out
 
 
+def step_lags(rows: list[dict], high: int) -> list[int]:
+    """Per step up, the intervals until usage reached 0.9 x the new demand (-1: never)."""
+    lags = []
+    for a, b in HIGH:
+        after = [r for r in rows if a <= r["interval"] < b]
+        hit = [r["interval"] - a for r in after if r["usage"] >= 0.9 * high]
+        lags.append(hit[0] if hit else -1)
+    return lags
+
+
+def read_rows(path: Path) -> list[dict]:
+    """One run's rows back from its CSV (numbers as numbers)."""
+    with open(path, newline="") as fh:
+        return [{k: float(v) if "." in v else int(v) for k, v in r.items()}
+                for r in csv.DictReader(fh)]  # fmt: skip
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--filters", default="kalman,hinf,mcckf,last,adaptive")
@@ -96,24 +113,32 @@ def main(argv=None) -> int:
         help="seconds between creating the guest and the schedule's start (daemon start-up)",
     )
     ap.add_argument("--out", default=str(REPO / "docs" / "realxen"))
+    ap.add_argument(
+        "--replot",
+        action="store_true",
+        help="no Xen: rebuild the summary and plot from OUT/wl1-FILTER.csv of earlier runs",
+    )
     a = ap.parse_args(argv)
-    reason = rx.preflight()
-    if reason:
-        print(f"cannot run: {reason}", file=sys.stderr)
-        return 2
     out = Path(a.out)
-    out.mkdir(parents=True, exist_ok=True)
-    results = {}
     start = time.monotonic()
-    with rx.boot(a.scheduler) as h:
-        for filt in a.filters.split(","):
-            t = time.monotonic()
-            results[filt] = rows = run_one(h, filt, a.base, a.high, a.lead)
-            with open(out / f"wl1-{filt}.csv", "w", newline="") as fh:
-                w = csv.DictWriter(fh, fieldnames=list(rows[0]))
-                w.writeheader()
-                w.writerows(rows)
-            print(f"{filt}: {len(rows)} intervals, {time.monotonic() - t:.0f} s", flush=True)
+    if a.replot:
+        results = {f: read_rows(out / f"wl1-{f}.csv") for f in a.filters.split(",")}
+    else:
+        reason = rx.preflight()
+        if reason:
+            print(f"cannot run: {reason}", file=sys.stderr)
+            return 2
+        out.mkdir(parents=True, exist_ok=True)
+        results = {}
+        with rx.boot(a.scheduler) as h:
+            for filt in a.filters.split(","):
+                t = time.monotonic()
+                results[filt] = rows = run_one(h, filt, a.base, a.high, a.lead)
+                with open(out / f"wl1-{filt}.csv", "w", newline="") as fh:
+                    w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+                    w.writeheader()
+                    w.writerows(rows)
+                print(f"{filt}: {len(rows)} intervals, {time.monotonic() - t:.0f} s", flush=True)
     summary = []
     for filt, rows in results.items():
         su, sc = sum(r["usage"] for r in rows), sum(r["cap"] for r in rows)
@@ -126,6 +151,7 @@ def main(argv=None) -> int:
                 "slack": round(1 - su / sc, 3),
                 "seconds_at_cap": sum(r["seconds_at_cap"] for r in rows),
                 "seconds": sum(r["seconds"] for r in rows),
+                "step_lag_intervals": " ".join(str(n) for n in step_lags(rows, a.high)),
             }
         )
     with open(out / "wl1-summary.csv", "w", newline="") as fh:

@@ -32,7 +32,7 @@ controller:
   c_max: 0.85
   estimate_v: true            # V from the recent spread of usage (never below v)
   v_window: 24
-  saturation_margin: 0.02     # usage >= 98 % of the cap: saturated (demand unknown)
+  saturation_margin: 0.1      # usage >= 90 % of the cap: saturated (demand unknown)
   throttle_threshold: 0.5     # cgroup backend: this share of CFS periods throttled
   saturation_growth: 1.5      # a saturated guest's next cap >= 1.5 x its cap
   max_drop: 0.5               # a cap falls by at most half per interval

@@ -41,7 +41,7 @@ class FilterParams:
     error_window: int = 24  # intervals of prediction errors behind the choice of c
     c_min: float = 0.5  # most headroom: allocation <= prediction / c_min
     c_max: float = 0.85  # least headroom: allocation >= prediction / c_max
-    saturation_margin: float = 0.02  # usage >= (1 - margin) * cap counts as saturated
+    saturation_margin: float = 0.1  # usage >= (1 - margin) * cap counts as saturated
     throttle_threshold: float = 0.5  # cgroup: throttled share of CFS periods => saturated
     saturation_growth: float = 1.5  # a saturated domain's next cap >= growth * cap in force
     max_drop: float = 0.5  # a cap falls by at most this fraction per interval
