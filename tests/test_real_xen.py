@@ -214,10 +214,12 @@ def test_step_up_raises_cap_within_a_few_intervals(scenario):
 
 def test_domain0_and_excluded_guest_never_capped(scenario):
     rows = scenario["rows"]  # the dry run, where there is one, included
-    assert rows
-    for r in (r for r in rows if "caps" in r):
-        assert r["caps"].get("Domain-0") == 0, r
-        assert r["caps"].get("excl") == 0, r
+    # A row's caps can miss a domain (xl listed them while a guest was being created):
+    # such a row says nothing about that domain, but most rows must show both.
+    for name in ("Domain-0", "excl"):
+        seen = [r["caps"][name] for r in rows if name in r.get("caps", {})]
+        assert len(seen) > len(rows) // 2, (name, len(seen), len(rows))
+        assert set(seen) == {0}, (name, sorted(set(seen)))
     assert "excl" not in rx.parse_metrics(scenario["metrics_b"], "viresad_domain_cap_cpus")
 
 
