@@ -5,6 +5,7 @@ import pytest
 from test_loop import ScriptedBackend, interval
 
 from viresad import adaptive as ad
+from viresad.backends.base import DomainRef
 from viresad.backends.cgroup import Throttling
 from viresad.bank import SisoBank
 from viresad.clock import ManualClock
@@ -181,9 +182,10 @@ def test_closed_loop_a_censored_step_is_caught_faster():
 
 
 def test_throttled_share_is_per_interval_from_cumulative_counters():
-    loop = ControlLoop(Config(controller=ADAPTIVE), ScriptedBackend(ManualClock()),
-                       ManualClock(), Metrics(process=False))  # fmt: skip
-    ref = ScriptedBackend(ManualClock()).add("web", 3, 30.0)
+    clock = ManualClock()
+    loop = ControlLoop(Config(controller=ADAPTIVE), ScriptedBackend(clock), clock,
+                       Metrics(process=False))  # fmt: skip
+    ref = DomainRef("web", 3)
     first = loop._throttled_share([ref], {ref: Throttling(100, 10, 0.5, 0.0)})
     assert np.isnan(first[0])  # no earlier reading: unknown, not zero
     share = loop._throttled_share([ref], {ref: Throttling(200, 60, 1.5, 5.0)})

@@ -254,7 +254,7 @@ class SisoBank:
         self.p_prior[s] = p_post + w
         self.gain[s] = gain
         self.alloc[s] = alloc
-        return StepResult(in_force, x, alloc, gain, np.broadcast_to(c, (m,)).copy(), sat)
+        return StepResult(in_force, x, alloc, gain, c.copy(), sat)
 
 
 class MimoGroup:

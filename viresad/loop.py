@@ -272,6 +272,8 @@ class ControlLoop:
         """Per domain, the share of CFS periods throttled since the last interval (NaN where
         the backend does not count throttling, or for a domain's first interval)."""
         share = np.full(len(refs), np.nan)
+        if not now and not self._throttle_seen:  # a backend without counters (Xen, fake)
+            return share
         for i, ref in enumerate(refs):
             current, before = _counters(now.get(ref)), self._throttle_seen.get(ref)
             if current is not None and before is not None and current[0] > before[0]:
