@@ -17,9 +17,9 @@ from pathlib import Path
 
 import numpy as np
 
-from viresad.bank import SisoBank
+from viresad.filters.bank import SisoBank
+from viresad.filters.reference import ScalarFilter
 from viresad.params import FILTERS, FilterParams
-from viresad.reference import ScalarFilter
 
 
 def domain_params(n: int, kind: str) -> list[FilterParams]:

@@ -2,7 +2,7 @@
 
     python benchmarks/bench_daemon.py [--warmup 20] [--measure 60]
 
-Runs the real `viresad` process with the xen backend on the mock xl/xentop of tests/mock_xen
+Runs the real `viresad` process with the xen backend on the mock xl/xentop of tests/support/mock_xen
 (sample_period 1 s, interval 5 s, mcckf), lets it converge, then measures. Targets (issue:
 daemon): at 1,000 domains under 2 % of one core and under 150 MB RSS.
 """
@@ -19,7 +19,7 @@ from pathlib import Path
 
 import psutil
 
-MOCK_DIR = Path(__file__).resolve().parent.parent / "tests" / "mock_xen"
+MOCK_DIR = Path(__file__).resolve().parent.parent / "tests" / "support" / "mock_xen"
 sys.path.insert(0, str(MOCK_DIR.parent))
 from mock_xen import mockxen  # noqa: E402
 

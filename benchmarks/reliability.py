@@ -2,12 +2,12 @@
 
     python benchmarks/reliability.py [--domains 1000] [--intervals 2000] [--skip-xen]
 
-1. A soak of the control loop on the fake backend (tests/soak.py): `--domains` domains with
+1. A soak of the control loop on the fake backend (tests/support/soak.py): `--domains` domains with
    churn (add, remove, reboot, migrate), odd names and injected faults for `--intervals`
    control intervals, every cap write checked; RSS sampled through the run.
-2. Every xl/xentop fault of tests/xen_faults.py under the real daemon on the mock tools.
-3. The invalid configurations of tests/test_config.py and the malformed traces of
-   tests/test_replay.py, each run through the CLI.
+2. Every xl/xentop fault of tests/support/xen_faults.py under the real daemon on the mock tools.
+3. The invalid configurations of tests/unit/test_config.py and the malformed traces of
+   tests/unit/test_replay.py, each run through the CLI.
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ from pathlib import Path
 TESTS = Path(__file__).resolve().parent.parent / "tests"
 sys.path.insert(0, str(TESTS))
 
-from soak import run_soak  # noqa: E402
+from support.soak import run_soak  # noqa: E402
 
 from viresad.cli import main as cli  # noqa: E402
 
@@ -67,7 +67,7 @@ def main() -> None:
           f"max {max(rss):.1f}")  # fmt: skip
 
     if not args.skip_xen:
-        from xen_faults import INTERVAL_S, run_faults
+        from support.xen_faults import INTERVAL_S, run_faults
 
         with tempfile.TemporaryDirectory() as tmp:
             run = run_faults(Path(tmp))
@@ -87,8 +87,8 @@ def main() -> None:
             f"{c.label} {c.recovery_s:.1f} s" for c in slowest))  # fmt: skip
         print(f"  cap calls checked: forbidden or out-of-bounds: {len(run.violations)}")
 
-    from test_config import INVALID
-    from test_replay import BAD_TRACES
+    from unit.test_config import INVALID
+    from unit.test_replay import BAD_TRACES
 
     ok, n = rejected(INVALID, lambda p: ["--config", str(p), "--check"])
     print(f"invalid configs rejected with exit 2 naming the file: {ok}/{n}")

@@ -1,15 +1,7 @@
-import os
 from pathlib import Path
 
 import pytest
-
-REPO = Path(__file__).resolve().parent.parent
-DATA = Path(__file__).resolve().parent / "data"
-
-
-def shared_path() -> Path:
-    """The project's shared reference material; override with VIRESAD_SHARED."""
-    return Path(os.environ.get("VIRESAD_SHARED", REPO.parent / "shared"))
+from support.paths import shared_path
 
 
 @pytest.fixture

@@ -9,7 +9,6 @@ from collections.abc import Sequence
 from dataclasses import replace
 
 from viresad import __version__
-from viresad.bank import GroupSpec
 from viresad.config import (
     ADAPTIVE_GROUP_MESSAGE,
     GROUP_DEFAULT_THETA,
@@ -17,6 +16,7 @@ from viresad.config import (
     ConfigError,
     load,
 )
+from viresad.filters.bank import GroupSpec
 from viresad.params import ADAPTIVE, FILTERS, FilterParams
 from viresad.replay import ORACLE, format_table, replay, summarize, write_runs_csv
 from viresad.trace import TraceError, read_trace
@@ -213,7 +213,7 @@ def _run_replay(args: argparse.Namespace) -> int:
 def _run_experiment(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from viresad import experiment
+    from viresad.lab import experiment
 
     controllers = [f.strip() for f in args.filters.split(",") if f.strip()]
     unknown = [c for c in controllers if c not in experiment.CONTROLLERS]
@@ -224,7 +224,7 @@ def _run_experiment(args: argparse.Namespace) -> int:
         raise UsageError("--repeat must be >= 1")
     runner = experiment.run_controller
     if args.backend == "cgroup":
-        from viresad.testbed.run import run_testbed_controller, testbed_available
+        from viresad.lab.testbed.run import run_testbed_controller, testbed_available
 
         if "oracle" in controllers:
             raise UsageError("--backend cgroup: 'oracle' exists only on the simulated host")

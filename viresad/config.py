@@ -17,7 +17,7 @@ from typing import Any
 
 import yaml
 
-from viresad.bank import GroupSpec
+from viresad.filters.bank import GroupSpec
 from viresad.params import ADAPTIVE, FilterParams
 
 BACKENDS = ("xen", "fake", "cgroup")

@@ -19,9 +19,9 @@ import numpy as np
 
 from viresad.allocation import cap_problem, to_cap
 from viresad.backends.base import Backend, BackendError, DomainInfo, DomainRef
-from viresad.bank import BankStep, DomainBank
 from viresad.clock import Clock
 from viresad.config import Config
+from viresad.filters.bank import BankStep, DomainBank
 from viresad.metrics import DomainStatus, Metrics, Snapshot
 from viresad.params import ADAPTIVE
 

@@ -19,7 +19,7 @@ from typing import TextIO
 import numpy as np
 
 from viresad.allocation import allocate
-from viresad.bank import DomainBank, GroupSpec
+from viresad.filters.bank import DomainBank, GroupSpec
 from viresad.params import FilterParams
 from viresad.trace import Trace, TraceError
 

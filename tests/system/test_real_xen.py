@@ -1,0 +1,266 @@
+"""viresad on a real Xen 4.17 Dom0 (QEMU TCG), against the real xl, xentop and schedulers.
+
+Run with `pytest -m realxen` (see realxen/README.md). Skips unless qemu-system-x86_64 is
+installed, ~3 GiB of memory is free and the images are cached or can be built. Every
+assertion reads the hypervisor (`xl sched-credit2` / `xl sched-credit`, `xentop -b`),
+recorded once a second inside Dom0 by realxen/recorder.py while the daemon runs there as in
+production (`python3 -m viresad --config ...`, real /usr/sbin/xl and /usr/sbin/xentop).
+
+One boot per scheduler runs one scenario (the `scenario` fixture); the tests check it:
+  guests: steady (duty 30, pre-capped at 90 by hand), mid (duty 50, destroyed mid-run),
+          excl (duty 20, in `exclude`), late (created mid-run at duty 15, steps to 60)
+  1. the daemon (on_exit: restore) for ~2.5 minutes, recorder on; on the credit2 host it
+     starts with dry_run: true (nothing may be written) and a SIGHUP reload turns it off
+  2. SIGTERM: the caps found at start are put back
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(REPO))
+
+from realxen import host as rx  # noqa: E402
+
+pytestmark = pytest.mark.realxen
+
+_reason = rx.preflight()
+if _reason:
+    pytest.skip(f"real Xen host unavailable: {_reason}", allow_module_level=True)
+
+C = 0.8
+A_MIN, A_MAX = 20, 100
+TOL = 5.0  # percent points of usage (emulation is noisy)
+INTERVAL = 5
+PRECAP = 90  # set by hand on `steady` before the daemon starts
+STEP_AFTER_S = 40  # `late` steps up this long after its creation
+
+
+def config(dry_run: bool = False, on_exit: str = "restore") -> str:
+    text = (REPO / "config" / "host.yaml").read_text()
+    for old, new in (
+        ("exclude: []", "exclude: [excl]"),
+        ("dry_run: false", f"dry_run: {str(dry_run).lower()}"),
+        ("on_exit: leave", f"on_exit: {on_exit}"),
+    ):
+        assert old in text, f"config/host.yaml no longer has {old!r}"
+        text = text.replace(old, new)
+    return text
+
+
+def expected_cap(usage: float) -> float:
+    return min(A_MAX, max(A_MIN, usage / C))
+
+
+def wait_for_metrics(h: rx.Host, names: set[str], timeout: float = 420) -> dict[str, float]:
+    """Poll /metrics in Dom0 until every name has a cap; fail with the daemon's log."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        try:
+            caps = rx.parse_metrics(h.metrics(), "viresad_domain_cap_cpus")
+            if names <= set(caps):
+                return caps
+        except rx.HostError:
+            pass
+        if not h.daemon_alive():
+            break
+        time.sleep(2)
+    pytest.fail(f"daemon did not export caps for {sorted(names)}:\n{h.daemon_log()[-3000:]}")
+
+
+def wait_for_log(h: rx.Host, text: str, timeout: float = 120) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if text in h.daemon_log():
+            return
+        time.sleep(1)
+    pytest.fail(f"daemon log never showed {text!r}:\n{h.daemon_log()[-3000:]}")
+
+
+def consistent_snapshot(h: rx.Host) -> tuple[dict[str, int], dict[str, int]]:
+    """(caps from /metrics in percent, caps from xl) taken with no write in between."""
+    for _ in range(5):
+        m1 = rx.parse_metrics(h.metrics(), "viresad_domain_cap_cpus")
+        xl = h.caps()
+        m2 = rx.parse_metrics(h.metrics(), "viresad_domain_cap_cpus")
+        if m1 == m2:
+            return {n: round(v * 100) for n, v in m1.items()}, xl
+        time.sleep(1)
+    return {n: round(v * 100) for n, v in m2.items()}, xl
+
+
+def window(rows: list[dict], t0: float, t1: float) -> list[dict]:
+    return [r for r in rows if t0 <= r["t"] <= t1]
+
+
+def mean_usage(rows: list[dict], name: str) -> float:
+    vals = [r["cpu"][name] for r in rows if name in r["cpu"]]
+    assert vals, f"no xentop rows for {name}"
+    return sum(vals) / len(vals)
+
+
+def run_scenario(h: rx.Host) -> dict:
+    res: dict = {"scheduler": h.scheduler, "boot_s": h.boot_seconds}
+    t = time.monotonic()
+    h.create_guests(
+        {"steady": dict(duty_pct=30), "mid": dict(duty_pct=50), "excl": dict(duty_pct=20)}
+    )
+    res["create_s"] = time.monotonic() - t
+    h.set_cap("steady", PRECAP)
+    res["caps_before"] = h.caps()
+
+    h.start_recorder("rec")
+    t = time.monotonic()
+    dry = h.scheduler == "credit2"  # one host is enough: dry_run is scheduler-independent
+    h.start_daemon(config(dry_run=dry), tag="viresad")
+    wait_for_metrics(h, {"steady", "mid"})
+    res["daemon_up_s"] = time.monotonic() - t
+    if dry:  # a few intervals dry, then SIGHUP into the real run (one daemon start fewer)
+        res["dry_start_t"] = h.now()
+        h.sleep(2 * INTERVAL)
+        res["dry_metrics"] = h.metrics()
+        res["dry_caps_after"] = h.caps()
+        res["dry_end_t"] = h.now()
+        h.reload_daemon(config(), tag="viresad")
+        wait_for_log(h, "reloaded")
+    h.sleep(4 * INTERVAL)  # converge (Dom0's clock: see rx.Host.now)
+    res["snap_a"] = consistent_snapshot(h)
+    res["snap_a_t"] = h.now()
+
+    created = h.now()
+    h.create_guest("late", duty_pct=15, step=(60, STEP_AFTER_S), t0=created)
+    res["late_created_t"], res["late_step_t"] = created, created + STEP_AFTER_S
+    h.destroy("mid")
+    res["mid_destroyed_t"] = h.now()
+    h.sleep_until(res["late_step_t"] + 12 * INTERVAL)
+    res["snap_b"] = consistent_snapshot(h)
+    res["metrics_b"] = h.metrics()
+    res["snap_b_t"] = h.now()
+    res["stop_s"] = h.stop_daemon()
+    res["rows"] = h.stop_recorder("rec")
+    if dry:
+        res["dry_rows"] = window(res["rows"], res["dry_start_t"], res["dry_end_t"])
+    res["caps_after"] = h.caps()
+    res["log"] = h.daemon_log()
+    return res
+
+
+@pytest.fixture(scope="session", params=["credit2", "credit"])
+def scenario(request):
+    if "realxen" not in (request.config.getoption("markexpr") or "") and not os.environ.get(
+        "VIRESAD_REALXEN"
+    ):
+        pytest.skip(
+            "boots Xen under QEMU for ~10 minutes: run with -m realxen (or VIRESAD_REALXEN=1)"
+        )
+    t = time.monotonic()
+    img = rx.build_images()
+    build_s = time.monotonic() - t
+    h = rx.boot(request.param, img=img)
+    try:
+        res = run_scenario(h)
+    except Exception:
+        log = h.daemon_log()[-3000:]
+        h.poweroff()
+        raise RuntimeError(f"scenario failed; daemon log tail:\n{log}") from None
+    h.poweroff()
+    res["build_s"] = build_s
+    res["wall_s"] = time.monotonic() - t
+    print(
+        f"\nrealxen {request.param}: build {build_s:.0f} s, boot {res['boot_s']:.0f} s, "
+        f"guests {res['create_s']:.0f} s, daemon up {res['daemon_up_s']:.0f} s, "
+        f"stop {res['stop_s']:.1f} s, total {res['wall_s']:.0f} s"
+    )
+    if os.environ.get("VIRESAD_REALXEN_KEEP"):
+        (h.run_dir / "result.repr").write_text(repr(res))
+    return res
+
+
+def test_steady_guests_converge_to_usage_over_c(scenario):
+    rows = window(scenario["rows"], scenario["snap_a_t"] - 2 * INTERVAL, scenario["snap_a_t"])
+    _, xl = scenario["snap_a"]
+    for name in ("steady", "mid"):
+        u = mean_usage(rows, name)
+        assert abs(xl[name] * C - expected_cap(u) * C) <= TOL, (name, u, xl[name])
+
+
+def test_step_up_raises_cap_within_a_few_intervals(scenario):
+    rows, ts = scenario["rows"], scenario["late_step_t"]
+    before = [
+        r["caps"]["late"]
+        for r in window(rows, ts - 2 * INTERVAL, ts)
+        if "late" in r.get("caps", {})
+    ]
+    assert before, "late was not capped before its step"
+    after = [
+        r["caps"]["late"]
+        for r in window(rows, ts, ts + 5 * INTERVAL)
+        if "late" in r.get("caps", {})
+    ]
+    assert max(after) >= max(before) + 10, (before, after)
+    # and it ends at its new usage / c
+    tail = window(rows, scenario["snap_b_t"] - 3 * INTERVAL, scenario["snap_b_t"])
+    u = mean_usage(tail, "late")
+    assert u > 35, f"late's demand did not step up (usage {u:.1f})"
+    _, xl = scenario["snap_b"]
+    assert abs(xl["late"] * C - expected_cap(u) * C) <= TOL, (u, xl["late"])
+
+
+def test_domain0_and_excluded_guest_never_capped(scenario):
+    rows = scenario["rows"]  # the dry run, where there is one, included
+    # A row's caps can miss a domain (xl listed them while a guest was being created):
+    # such a row says nothing about that domain, but most rows must show both.
+    for name in ("Domain-0", "excl"):
+        seen = [r["caps"][name] for r in rows if name in r.get("caps", {})]
+        assert len(seen) > len(rows) // 2, (name, len(seen), len(rows))
+        assert set(seen) == {0}, (name, sorted(set(seen)))
+    assert "excl" not in rx.parse_metrics(scenario["metrics_b"], "viresad_domain_cap_cpus")
+
+
+def test_dry_run_writes_nothing(scenario):
+    if scenario["scheduler"] != "credit2":
+        pytest.skip("dry run is checked on the credit2 host only (scheduler-independent)")
+    before = scenario["caps_before"]
+    assert before["steady"] == PRECAP
+    for r in (r for r in scenario["dry_rows"] if "caps" in r):
+        assert r["caps"] == before, r
+    assert scenario["dry_caps_after"] == before
+    dry = rx.parse_metrics(scenario["dry_metrics"], "viresad_domain_cap_cpus")
+    assert abs(dry["steady"] * 100 - PRECAP) > 10, dry  # it computed a cap of its own
+    assert 'viresad_cap_writes_total{result="dry_run"}' in scenario["dry_metrics"]
+
+
+def test_guest_created_mid_run_is_controlled(scenario):
+    rows = window(scenario["rows"], scenario["late_created_t"], scenario["late_step_t"])
+    caps = [r["caps"]["late"] for r in rows if "late" in r.get("caps", {})]
+    assert caps and caps[-1] > 0, caps
+    u = mean_usage(rows[-2 * INTERVAL :], "late")
+    assert abs(caps[-1] * C - expected_cap(u) * C) <= TOL, (u, caps[-1])
+
+
+def test_destroyed_guest_is_dropped(scenario):
+    m = scenario["metrics_b"]
+    assert 'domain="mid"' not in m
+    assert 'domain="late"' in m
+    assert "mid" not in scenario["snap_b"][1]
+
+
+def test_on_exit_restore_puts_back_caps_found_at_start(scenario):
+    after = scenario["caps_after"]
+    assert after["steady"] == PRECAP, after
+    assert after["late"] == 0 and after["excl"] == 0 and after["Domain-0"] == 0, after
+    assert scenario["stop_s"] < 15
+
+
+def test_metrics_serve_the_caps_the_hypervisor_shows(scenario):
+    for snap in ("snap_a", "snap_b"):
+        metrics, xl = scenario[snap]
+        assert metrics, snap
+        for name, cap in metrics.items():
+            assert xl[name] == cap, (snap, name, metrics, xl)

@@ -1,0 +1,193 @@
+"""viresad's adaptive controller (adaptive.py): saturation, censoring, headroom, move limits."""
+
+import numpy as np
+import pytest
+from support.scripted import ScriptedBackend, interval
+
+from viresad.backends.base import DomainRef
+from viresad.backends.cgroup import Throttling
+from viresad.clock import ManualClock
+from viresad.config import Config
+from viresad.filters import adaptive as ad
+from viresad.filters.bank import SisoBank
+from viresad.loop import ControlLoop
+from viresad.metrics import Metrics
+from viresad.params import FilterParams
+
+ADAPTIVE = FilterParams(filter="adaptive")
+
+
+def one(params: FilterParams) -> tuple[SisoBank, np.ndarray]:
+    bank = SisoBank()
+    return bank, np.array([bank.add(params)])
+
+
+def test_row_quantile_matches_numpy_with_missing_values():
+    rng = np.random.default_rng(3)
+    values = rng.normal(size=(50, 30))
+    values[rng.random(values.shape) < 0.3] = np.nan
+    values[7] = np.nan  # a row with nothing
+    q = rng.uniform(0, 1, size=50)
+    got, count = ad.row_quantile(values, q)
+    for i in range(50):
+        row = values[i][~np.isnan(values[i])]
+        assert count[i] == len(row)
+        if len(row):
+            assert got[i] == pytest.approx(np.quantile(row, q[i]))
+        else:
+            assert np.isnan(got[i])
+
+
+def test_robust_noise_variance_sees_noise_not_a_step():
+    rng = np.random.default_rng(5)
+    y = 40 + rng.normal(0, 3.0, size=200)
+    y[150:] += 40  # one step
+    z = np.diff(y)[-24:][::-1][None, :]  # newest first, includes the step
+    v = ad.robust_noise_variance(z, np.array([24]), np.array([24]), np.array([1.0]))
+    assert 9.0 * 0.4 < v[0] < 9.0 * 2.0  # about sigma^2 = 9, not the step's 40^2
+    few = ad.robust_noise_variance(z, np.array([2]), np.array([24]), np.array([1.0]))
+    assert few[0] == 1.0  # fewer than 3 differences: the configured floor
+
+
+def test_saturated_domain_is_not_believed_and_grows_fast():
+    """At the cap, the paper's filters take usage = demand; adaptive takes it as a bound."""
+    results = {}
+    for name, params in (("kalman", FilterParams(filter="kalman")), ("adaptive", ADAPTIVE)):
+        bank, slot = one(params)
+        for _ in range(10):
+            bank.step(slot, np.array([60.0]), np.array([np.nan]))
+        r = bank.step(slot, np.array([40.0]), np.array([40.0]))  # pinned at a cap of 40
+        results[name] = r
+    k, a = results["kalman"], results["adaptive"]
+    assert not k.saturated[0] and a.saturated[0]
+    assert k.prediction[0] < 59.0  # took the censored value for a fall in demand
+    assert a.prediction[0] == pytest.approx(60.0, abs=0.01)  # kept what it knew: demand >= 40
+    assert a.gain[0] == 0.0
+    assert a.allocation[0] >= 1.5 * 40.0
+
+
+def test_throttling_counts_as_saturation_below_the_cap():
+    bank, slot = one(ADAPTIVE)
+    r = bank.step(slot, np.array([30.0]), np.array([50.0]), np.array([0.0]))
+    assert not r.saturated[0]
+    r = bank.step(slot, np.array([30.0]), np.array([50.0]), np.array([0.5]))
+    assert r.saturated[0]
+    assert r.allocation[0] >= 1.5 * 50.0
+
+
+def exceedance(params: FilterParams, demand: np.ndarray) -> tuple[float, float]:
+    """Open loop: share of intervals whose demand exceeded the allocation, and final c."""
+    bank, slot = one(params)
+    over = []
+    for y in demand:
+        r = bank.step(slot, np.array([y]))
+        over.append(y > r.allocation_in_force[0])
+    return float(np.mean(over[100:])), float(r.c[0])
+
+
+def test_headroom_follows_the_target_exceedance():
+    rng = np.random.default_rng(11)
+    demand = 50 * rng.lognormal(0, 0.15, size=3000)
+    loose, c_loose = exceedance(FilterParams(filter="adaptive", target_exceedance=0.2,
+                                             c_min=0.3, c_max=1.0), demand)  # fmt: skip
+    tight, c_tight = exceedance(FilterParams(filter="adaptive", target_exceedance=0.02,
+                                             c_min=0.3, c_max=1.0), demand)  # fmt: skip
+    paper, _ = exceedance(FilterParams(filter="kalman"), demand)
+    assert c_tight < c_loose
+    assert tight < paper < loose
+    assert 0.1 < loose < 0.35
+    assert tight < 0.06
+
+
+def test_smooth_demand_gets_c_max_noisy_demand_more_headroom():
+    rng = np.random.default_rng(2)
+    _, c_smooth = exceedance(ADAPTIVE, 50 + rng.normal(0, 0.2, size=300))
+    _, c_noisy = exceedance(ADAPTIVE, 50 * rng.lognormal(0, 0.3, size=300))
+    assert c_smooth == ADAPTIVE.c_max
+    assert ADAPTIVE.c_min <= c_noisy < 0.7
+
+
+def test_caps_fall_by_at_most_max_drop_per_interval():
+    bank, slot = one(ADAPTIVE)
+    for _ in range(30):
+        r = bank.step(slot, np.array([80.0]))
+    allocs = [r.allocation[0]]
+    for _ in range(6):
+        r = bank.step(slot, np.array([10.0]))
+        allocs.append(r.allocation[0])
+    steps = np.array(allocs[1:]) / np.array(allocs[:-1])
+    assert np.all(steps >= 1 - ADAPTIVE.max_drop - 1e-9)
+    assert allocs[-1] == ADAPTIVE.a_min  # it does get there
+
+
+def test_paper_filters_are_unchanged_by_the_adaptive_inputs():
+    """cap and throttled are adaptive's inputs only: kalman gives the same either way."""
+    rng = np.random.default_rng(4)
+    ys = rng.uniform(0, 100, size=40)
+    a, sa = one(FilterParams(filter="kalman"))
+    b, sb = one(FilterParams(filter="kalman"))
+    for y in ys:
+        ra = a.step(sa, np.array([y]))
+        rb = b.step(sb, np.array([y]), np.array([20.0]), np.array([0.9]))
+        assert ra.allocation[0] == rb.allocation[0]
+        assert not rb.saturated[0]
+
+
+class CensoringBackend(ScriptedBackend):
+    """Usage cannot exceed the cap in force (what Xen and CFS do), with throttle counters."""
+
+    def __init__(self, clock: ManualClock) -> None:
+        super().__init__(clock)
+        self.demand: dict = {}
+        self.periods = 0
+        self.throttled = 0
+
+    def poll(self):
+        for ref, d in self.demand.items():
+            cap = self.caps[ref] or 100 * self.vcpus[ref]
+            self.usage[ref] = min(d, cap)
+            self.periods += 10
+            self.throttled += 10 if d > cap else 0
+        return super().poll()
+
+    def throttling(self):
+        return {ref: Throttling(self.periods, self.throttled, 0.0, self.clock.now())
+                for ref in self.demand}  # fmt: skip
+
+
+def intervals_to_cover(filter_name: str) -> tuple[int, list]:
+    clock = ManualClock()
+    backend = CensoringBackend(clock)
+    ref = backend.add("web", 3, 30.0)
+    backend.demand[ref] = 30.0
+    loop = ControlLoop(Config(controller=FilterParams(filter=filter_name)), backend, clock,
+                       Metrics(process=False))  # fmt: skip
+    loop.start()
+    interval(loop, clock, 30)
+    backend.demand[ref] = 90.0
+    snaps = []
+    for n in range(1, 30):
+        snaps.append(interval(loop, clock).domains[0])
+        if backend.caps[ref] >= 90:
+            return n, snaps
+    return 99, snaps
+
+
+def test_closed_loop_a_censored_step_is_caught_faster():
+    n_kalman, _ = intervals_to_cover("kalman")
+    n_adaptive, snaps = intervals_to_cover("adaptive")
+    assert n_adaptive < n_kalman
+    assert snaps[0].saturated is True  # the loop passed the cap in force and the throttling
+    assert snaps[0].c is not None
+
+
+def test_throttled_share_is_per_interval_from_cumulative_counters():
+    clock = ManualClock()
+    loop = ControlLoop(Config(controller=ADAPTIVE), ScriptedBackend(clock), clock,
+                       Metrics(process=False))  # fmt: skip
+    ref = DomainRef("web", 3)
+    first = loop._throttled_share([ref], {ref: Throttling(100, 10, 0.5, 0.0)})
+    assert np.isnan(first[0])  # no earlier reading: unknown, not zero
+    share = loop._throttled_share([ref], {ref: Throttling(200, 60, 1.5, 5.0)})
+    assert share[0] == pytest.approx(0.5)
+    assert np.isnan(loop._throttled_share([ref], {})[0])  # a backend without counters

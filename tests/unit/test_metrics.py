@@ -1,0 +1,58 @@
+"""/metrics against a golden file (node_exporter's end-to-end style)."""
+
+import os
+
+from prometheus_client import generate_latest
+from prometheus_client.parser import text_string_to_metric_families
+from support.paths import DATA
+
+from viresad import __version__
+from viresad.metrics import DomainStatus, Metrics, Snapshot
+
+GOLDEN = DATA / "metrics.golden"
+
+
+def render() -> str:
+    m = Metrics(process=False)
+    m.publish(
+        Snapshot(
+            7, 35.0,
+            (
+                DomainStatus("db", 4, "mcckf", 20.0, 21.5, 27, 0.8, None),
+                DomainStatus("web", 3, "hinf", 40.0, 41.0, 51, 1.25, 0.25, c=0.8),
+                DomainStatus("api", 5, "adaptive", 30.0, 30.5, 40, 0.4, c=0.875,
+                             saturated=True),
+            ),
+            stepped=2,
+        )
+    )  # fmt: skip
+    m.samples.inc(10)
+    m.intervals.inc(2)
+    m.cap_writes.labels("ok").inc(3)
+    m.backend_errors.labels("set_cap", "timeout").inc()
+    m.step_duration.observe(0.003)
+    m.subsystem("poll", True, 0.5)
+    return generate_latest(m.registry).decode().replace(__version__, "VERSION")
+
+
+def test_metrics_match_golden_file():
+    text = render()
+    if os.environ.get("VIRESAD_UPDATE_GOLDEN"):
+        GOLDEN.write_text(text)
+    assert text == GOLDEN.read_text()
+
+
+def test_metrics_parse_and_vanished_domain_disappears():
+    m = Metrics(process=False)
+    m.publish(Snapshot(1, 5.0, (DomainStatus("web", 3, "kalman", 40.0, 41.0, 51, 0.9),)))
+    assert m.registry.get_sample_value("viresad_domain_cap_cpus", {"domain": "web"}) == 0.51
+    m.publish(Snapshot(2, 10.0, ()))
+    assert m.registry.get_sample_value("viresad_domain_cap_cpus", {"domain": "web"}) is None
+    names = {f.name for f in text_string_to_metric_families(render())}
+    assert {"viresad_domain_usage_cpus", "viresad_cap_writes", "viresad_build_info"} <= names
+
+
+def test_process_metrics_present():
+    m = Metrics()
+    assert m.registry.get_sample_value("viresad_process_resident_memory_bytes") > 0
+    assert m.registry.get_sample_value("viresad_process_cpu_seconds_total") > 0

@@ -1,0 +1,187 @@
+import csv
+import gzip
+import json
+import os
+import stat
+import subprocess
+import sys
+import threading
+
+import numpy as np
+import pytest
+from support.paths import DATA
+
+from viresad.cli import main
+from viresad.filters.reference import ScalarFilter
+from viresad.params import FilterParams
+from viresad.replay import replay, summarize
+from viresad.trace import TraceError, read_trace
+
+TRACE = DATA / "two-tier.csv"
+
+
+def test_replay_matches_reference_and_out_csv(tmp_path, capsys):
+    out = tmp_path / "out.csv"
+    assert main(["replay", str(TRACE), "--filter", "mcckf", "--out", str(out)]) == 0
+    rows = list(csv.DictReader(out.open()))
+    assert list(rows[0]) == ["time", "domain", "usage", "prediction", "allocation"]
+    trace = read_trace(TRACE)
+    assert [r["domain"] for r in rows] == list(trace.domain)  # input order
+    ref = {d: ScalarFilter(FilterParams(filter="mcckf")) for d in ("web", "db")}
+    for r in rows:
+        pred, alloc = ref[r["domain"]].step(float(r["usage"]))
+        assert float(r["prediction"]) == pytest.approx(pred, abs=1e-5)
+        assert float(r["allocation"]) == pytest.approx(alloc, abs=1e-5)
+    assert "mcckf" in capsys.readouterr().out
+
+
+def test_summary_definitions():
+    trace = read_trace(TRACE)
+    run = replay(trace, "last", lambda _: FilterParams())
+    s = summarize(trace, run)
+    # allocation in force for a domain's first interval is a(1) = a_max
+    first = next(i for i, d in enumerate(trace.domain) if d == "web")
+    assert run.in_force[first] == 100.0
+    assert s.intervals == len(trace)
+    assert s.slack == pytest.approx(1 - trace.usage_pct.sum() / run.in_force.sum())
+    assert s.shortfall == pytest.approx(np.mean(trace.usage_pct > run.in_force))
+    assert 0 < s.shortfall < 1
+
+
+def test_compare_json_with_oracle(capsys):
+    assert main(["replay", str(TRACE), "--compare", "kalman,hinf,mcckf,last,oracle",
+                 "--format", "json"]) == 0  # fmt: skip
+    doc = json.loads(capsys.readouterr().out)
+    by = {f["filter"]: f for f in doc["filters"]}
+    assert set(by) == {"kalman", "hinf", "mcckf", "last", "oracle"}
+    assert by["oracle"]["shortfall"] == 0.0
+    assert by["kalman"]["shortfall"] > 0.0
+    assert doc["domains"] == 2
+
+
+def test_flags_override_config(tmp_path, capsys):
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text("controller:\n  filter: kalman\n  c: 0.5\n")
+    main(["replay", str(TRACE), "--config", str(cfg), "--format", "json"])
+    a = json.loads(capsys.readouterr().out)["filters"][0]
+    main(["replay", str(TRACE), "--config", str(cfg), "--c", "0.9", "--format", "json"])
+    b = json.loads(capsys.readouterr().out)["filters"][0]
+    assert a["mean_allocation_pct"] > b["mean_allocation_pct"]
+
+
+def test_mimo_group_flag_runs(capsys):
+    assert main(["replay", str(TRACE), "--group", "app=web,db", "--filter", "hinf",
+                 "--format", "json"]) == 0  # fmt: skip
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["filters"][0]["intervals"] == 80
+
+
+def test_invalid_parameter_is_named(capsys):
+    assert main(["replay", str(TRACE), "--filter", "hinf", "--theta", "1.5"]) == 2
+    err = capsys.readouterr().err
+    assert "--theta" in err and "1/v" in err
+    assert main(["replay", str(TRACE), "--c", "0"]) == 2
+    assert "--c" in capsys.readouterr().err
+
+
+BAD_TRACES = [
+    ("", "empty file"),
+    ("time,domain\n5,a\n", "missing column(s) usage"),
+    ("time,domain,usage\n", "no data rows"),
+    ("time,domain,usage\n5,a,abc\n", ":2: usage 'abc' is not a number"),
+    ("time,domain,usage\n5,a,-3\n", ":2: negative usage"),
+    ("time,domain,usage\n5,a,nan\n", ":2: usage 'nan' is not a finite number"),
+    ("time,domain,usage\n10,a,3\n5,a,4\n", ":3: time 5 for domain 'a' is not after"),
+    ("time,domain,usage\n5,a,3,9\n", ":2: 4 fields"),
+]
+
+
+@pytest.mark.parametrize(("text", "message"), BAD_TRACES)
+def test_malformed_trace_exits_2_and_writes_nothing(tmp_path, capsys, text, message):
+    path = tmp_path / "bad.csv"
+    path.write_text(text)
+    out = tmp_path / "out.csv"
+    assert main(["replay", str(path), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert message in err and str(path) in err
+    assert not out.exists()
+    assert list(tmp_path.iterdir()) == [path]  # no temp file left either
+
+
+def test_gzip_trace_and_missing_file(tmp_path):
+    gz = tmp_path / "t.csv.gz"
+    gz.write_bytes(gzip.compress(TRACE.read_bytes()))
+    assert len(read_trace(gz)) == 80
+    with pytest.raises(TraceError, match="cannot open"):
+        read_trace(tmp_path / "nope.csv")
+
+
+def test_console_script_runs_as_a_process():
+    proc = subprocess.run(
+        [sys.executable, "-m", "viresad", "replay", str(TRACE), "--compare", "kalman,last"],
+        capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    assert "kalman" in proc.stdout and "last" in proc.stdout
+
+
+def test_real_rubis_traces(shared_dir):
+    for path in sorted((shared_dir / "data" / "viresa-rubis").glob("*.csv")):
+        trace = read_trace(path)
+        runs = {f: summarize(trace, replay(trace, f, lambda _: FilterParams()))
+                for f in ("kalman", "hinf", "mcckf", "last", "oracle")}  # fmt: skip
+        assert runs["oracle"].shortfall == 0.0
+        assert all(r.intervals == 99 for r in runs.values())
+        # all filters allocate above the mean usage on these traces
+        assert all(r.mean_allocation_pct > r.mean_usage_pct for r in runs.values())
+
+
+def test_out_to_a_device_is_written_in_place_not_replaced(tmp_path):
+    fifo = tmp_path / "pipe"
+    os.mkfifo(fifo)
+    got = []
+    reader = threading.Thread(target=lambda: got.append(fifo.read_text()))
+    reader.start()
+    assert main(["replay", str(TRACE), "--out", str(fifo)]) == 0
+    reader.join(10)
+    assert got and got[0].startswith("time,domain,usage,prediction,allocation")
+    assert stat.S_ISFIFO(fifo.stat().st_mode)  # still a FIFO, not a regular file
+
+
+def test_adaptive_in_replay_flags_and_refusals(capsys):
+    assert main(["replay", str(TRACE), "--compare", "kalman,adaptive", "--format", "json"]) == 0
+    by = {f["filter"]: f for f in json.loads(capsys.readouterr().out)["filters"]}
+    assert set(by) == {"kalman", "adaptive"}
+    assert by["adaptive"]["mean_allocation_pct"] != by["kalman"]["mean_allocation_pct"]
+
+    def mean_allocation(target: str) -> float:
+        args = ["replay", str(TRACE), "--filter", "adaptive", "--target-exceedance", target]
+        assert main([*args, "--format", "json"]) == 0
+        return json.loads(capsys.readouterr().out)["filters"][0]["mean_allocation_pct"]
+
+    assert mean_allocation("0.3") < mean_allocation("0.01")
+    assert main(["replay", str(TRACE), "--filter", "adaptive", "--c-min", "2"]) == 2
+    assert "--c-min must be in (0, 1]" in capsys.readouterr().err
+    assert main(["replay", str(TRACE), "--compare", "adaptive", "--group", "app=web,db"]) == 2
+    assert "per domain (SISO) only" in capsys.readouterr().err
+
+
+def test_adaptive_on_real_traces_cuts_the_shortfall(shared_dir):
+    """The README's claim, on the three RUBiS runs together: less shortfall than Kalman."""
+    total = {"kalman": 0.0, "adaptive": 0.0}
+    for path in sorted((shared_dir / "data" / "viresa-rubis").glob("*.csv")):
+        trace = read_trace(path)
+        for f in total:
+            total[f] += summarize(trace, replay(trace, f, lambda _: FilterParams())).shortfall
+    assert total["adaptive"] < 0.8 * total["kalman"]
+
+
+def test_ctrl_c_exits_130_without_a_traceback(monkeypatch, capsys):
+    import viresad.cli as cli
+
+    def interrupted(args):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(cli, "_run_replay", interrupted)
+    assert main(["replay", str(TRACE)]) == 130
+    assert capsys.readouterr().err == "viresad: interrupted\n"

@@ -1,0 +1,443 @@
+"""Filter state for every domain of a host: a vectorised SISO bank and small MIMO groups.
+
+One call per control interval follows Algorithm 1 for every domain at once:
+  1. noise    z(k) = y(k) - y(k-1); W(k) by eq. (variance) / (covariance), W0 until T z's exist
+  2. update   K, x(k|k), P(k|k) (filters.py), then optional clamp of x(k|k) to [0, a_max]
+  3. predict  x(k+1|k) = x(k|k), P(k+1|k) = P(k|k) + W(k)   (A = I)
+  4. allocate a(k+1) by eq. (stoch4) (allocation.py)
+Before the first interval: x = x0, P = P0, x(1|0) = x0, P(1|0) = P0 + W0, a(1) from x0.
+Domains with `filter: adaptive` run their predictor through the same steps, with the
+saturation, censoring, V estimate, headroom and move limits of adaptive.py around them.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from viresad.allocation import allocate
+from viresad.filters import adaptive as ad
+from viresad.filters._paper import (
+    HINF,
+    KIND_CODES,
+    mimo_process_noise,
+    mimo_update,
+    siso_process_noise,
+    siso_update,
+)
+from viresad.params import ADAPTIVE, FilterParams
+
+
+@dataclass(frozen=True)
+class StepResult:
+    """Per stepped domain, aligned arrays (percent of one pCPU)."""
+
+    allocation_in_force: np.ndarray  # a(k): what had been set for the interval just measured
+    prediction: np.ndarray  # x(k+1|k)
+    allocation: np.ndarray  # a(k+1)
+    gain: np.ndarray  # K(k) (the diagonal of K for MIMO groups)
+    c: np.ndarray  # the c of a(k+1) = x(k+1|k) / c: the configured one, or adaptive's
+    saturated: np.ndarray  # adaptive: usage was at the cap in force (censored); else False
+
+
+class SisoBank:
+    """Independent SISO filters, one array element per slot; slots are reused after removal."""
+
+    _PARAM_FIELDS = (
+        "p0", "w0", "v", "theta", "sigma", "c", "a_min", "a_max", "x0",
+        "target_exceedance", "c_min", "c_max", "saturation_margin", "throttle_threshold",
+        "saturation_growth", "max_drop",
+    )  # fmt: skip
+
+    def __init__(self, capacity: int = 16) -> None:
+        self._size = 0
+        self._free: list[int] = []
+        self._tmax = 2  # columns of z_hist: the longest window or v_window in use
+        self._emax = 1  # columns of r_hist: the longest error_window in use
+        self._alloc_arrays(max(capacity, 1))
+
+    def _alloc_arrays(self, cap: int) -> None:
+        f = lambda: np.zeros(cap)  # noqa: E731
+        self.kind = np.zeros(cap, dtype=np.int8)
+        self.window = np.full(cap, 2, dtype=np.int64)
+        self.clamp = np.zeros(cap, dtype=bool)
+        self.floor = np.zeros(cap, dtype=bool)
+        self.adaptive = np.zeros(cap, dtype=bool)
+        self.estimate_v = np.zeros(cap, dtype=bool)
+        self.v_window = np.full(cap, 3, dtype=np.int64)
+        self.error_window = np.full(cap, 5, dtype=np.int64)
+        self.r_hist = np.full((cap, self._emax), np.nan)  # adaptive's r, newest first
+        self.par = {name: f() for name in self._PARAM_FIELDS}
+        self.x_post, self.p_post, self.x_prior, self.p_prior = f(), f(), f(), f()
+        self.y_prev, self.alloc, self.gain = f(), f(), f()
+        self.has_prev = np.zeros(cap, dtype=bool)
+        self.z_count = np.zeros(cap, dtype=np.int64)
+        self.z_hist = np.zeros((cap, self._tmax))  # newest first
+        self.in_use = np.zeros(cap, dtype=bool)
+
+    def _grow(self, cap: int, tmax: int, emax: int) -> None:
+        old = {k: v for k, v in vars(self).items() if isinstance(v, np.ndarray)}
+        old_par = self.par
+        n_old = len(self.kind)
+        self._tmax, self._emax = tmax, emax
+        self._alloc_arrays(cap)
+        for name, arr in old.items():
+            new = getattr(self, name)
+            if arr.ndim == 2:  # the histories: more columns, the old ones first
+                new[:n_old, : arr.shape[1]] = arr
+            else:
+                new[:n_old] = arr
+        for name, arr in old_par.items():
+            self.par[name][:n_old] = arr
+
+    @property
+    def capacity(self) -> int:
+        return len(self.kind)
+
+    def add(self, params: FilterParams) -> int:
+        """Register a domain; returns its slot, initialised as before the first interval."""
+        if self._free:
+            slot = self._free.pop()
+        else:
+            slot = self._size
+            self._size += 1
+        need_cap = max(self.capacity, 2 * self.capacity if slot >= self.capacity else 0)
+        is_adaptive = params.filter == ADAPTIVE
+        need_t = max(self._tmax, params.window, params.v_window if is_adaptive else 0)
+        need_e = max(self._emax, params.error_window if is_adaptive else 0)
+        if need_cap != self.capacity or need_t != self._tmax or need_e != self._emax:
+            self._grow(need_cap, need_t, need_e)
+        self.kind[slot] = KIND_CODES[params.predicting]
+        self.window[slot] = params.window
+        self.clamp[slot] = params.clamp_state
+        self.floor[slot] = params.floor_at_usage
+        self.adaptive[slot] = is_adaptive
+        self.estimate_v[slot] = params.estimate_v
+        self.v_window[slot] = params.v_window
+        self.error_window[slot] = params.error_window
+        for name in self._PARAM_FIELDS:
+            self.par[name][slot] = (
+                params.initial_estimate if name == "x0" else getattr(params, name)
+            )
+        self.in_use[slot] = True
+        self.reset(slot)
+        return slot
+
+    def remove(self, slot: int) -> None:
+        if not self.in_use[slot]:
+            raise KeyError(f"slot {slot} is not in use")
+        self.in_use[slot] = False
+        self._free.append(slot)
+
+    def reset(self, slot: int) -> None:
+        """Start one domain over (a reboot) without touching the others."""
+        p = self.par
+        self.x_post[slot] = self.x_prior[slot] = p["x0"][slot]
+        self.p_post[slot] = p["p0"][slot]
+        self.p_prior[slot] = p["p0"][slot] + p["w0"][slot]
+        self.has_prev[slot] = False
+        self.z_count[slot] = 0
+        self.z_hist[slot] = 0.0
+        self.gain[slot] = 0.0
+        self.y_prev[slot] = 0.0
+        self.r_hist[slot] = np.nan
+        self.alloc[slot] = allocate(
+            p["x0"][slot], 0.0, p["c"][slot], p["a_min"][slot], p["a_max"][slot], False
+        )
+
+    def step(
+        self,
+        slots: np.ndarray,
+        y: np.ndarray,
+        cap: np.ndarray | None = None,
+        throttled: np.ndarray | None = None,
+    ) -> StepResult:
+        """Consume one interval's mean usage `y` for each slot in `slots` (distinct).
+
+        `cap` is the cap in force during the interval (NaN where unknown or uncapped: the
+        bank's own allocation stands in, as in replay) and `throttled` the interval's
+        throttled share of CFS periods (NaN where the backend does not count it); only
+        adaptive domains read them.
+        """
+        slots = np.asarray(slots, dtype=np.int64)
+        y = np.asarray(y, dtype=float)
+        m = len(slots)
+        # The usual case, every domain in slot order, works on views instead of copies.
+        contiguous = (
+            m > 0
+            and slots[0] == 0
+            and slots[-1] == m - 1
+            and (m == 1 or bool(np.all(np.diff(slots) == 1)))
+        )
+        s: slice | np.ndarray = slice(0, m) if contiguous else slots
+        p = {name: arr[s] for name, arr in self.par.items()}
+        in_force = self.alloc[s].copy()
+        x_prior = self.x_prior[s]
+        adaptive = self.adaptive[s]
+        any_adaptive = bool(adaptive.any())
+        if any_adaptive:  # adaptive.py steps 1-2: a saturated domain's usage is a bound
+            cap_now = in_force if cap is None else np.asarray(cap, dtype=float)
+            cap_now = np.where(np.isfinite(cap_now), cap_now, in_force)
+            share = np.full(m, np.nan) if throttled is None else np.asarray(throttled, float)
+            sat = adaptive & ad.saturated(
+                y, cap_now, p["saturation_margin"], share, p["throttle_threshold"]
+            )
+            y_seen = np.where(sat, np.maximum(y, x_prior), y)
+        else:
+            sat = np.zeros(m, dtype=bool)
+            y_seen = y
+
+        # 1. noise. A domain without a previous measurement shifts in z = 0 (its history is
+        # all zeros after reset, and W = W0 until it has T differences, so this is inert).
+        has_prev = self.has_prev[s]
+        hist = self.z_hist[s]
+        z = np.where(has_prev, y_seen - self.y_prev[s], 0.0)
+        hist[:, 1:] = hist[:, :-1]
+        hist[:, 0] = z
+        window = self.window[s]
+        count = np.minimum(self.z_count[s] + has_prev, self._tmax)
+        longest = np.where(adaptive, np.maximum(window, self.v_window[s]), window)
+        short = np.flatnonzero(longest < self._tmax)
+        if len(short):  # forget what just left the longest window a domain uses
+            hist[short, longest[short]] = 0.0
+        w = np.where(count >= window, siso_process_noise(hist, window), p["w0"])
+        v = p["v"]
+        if any_adaptive:  # adaptive.py step 3
+            v_hat = ad.robust_noise_variance(hist, count, self.v_window[s], v)
+            with np.errstate(all="ignore"):
+                hinf_cap = np.where(p["theta"] > 0, ad.HINF_V_SHARE / p["theta"], np.inf)
+            v_hat = np.where(self.kind[s] == HINF, np.maximum(v, np.minimum(v_hat, hinf_cap)),
+                             v_hat)  # fmt: skip
+            v = np.where(adaptive & self.estimate_v[s], v_hat, v)
+
+        # 2. update; a censored measurement teaches nothing: x >= what was seen, P stays.
+        x, p_post, gain = siso_update(
+            self.kind[s], x_prior, self.p_prior[s], self.p_post[s], y_seen,
+            v, p["theta"], p["sigma"],
+        )  # fmt: skip
+        if any_adaptive:
+            x = np.where(sat, y_seen, x)
+            p_post = np.where(sat, self.p_prior[s], p_post)
+            gain = np.where(sat, 0.0, gain)
+        x = np.where(self.clamp[s], np.clip(x, 0.0, p["a_max"]), x)
+
+        # 3. predict (A = I) and 4. allocate
+        c = p["c"]
+        if any_adaptive:  # adaptive.py step 4
+            r_hist = self.r_hist[s]
+            r_hist[:, 1:] = r_hist[:, :-1]
+            r_hist[:, 0] = ad.needed_c(x_prior, y, cap_now, sat, p["a_min"])
+            if not contiguous:
+                self.r_hist[s] = r_hist
+            c_adaptive = ad.choose_c(
+                r_hist, self.error_window[s], p["target_exceedance"], c, p["c_min"], p["c_max"]
+            )
+            c = np.where(adaptive, c_adaptive, c)
+        alloc = allocate(x, y, c, p["a_min"], p["a_max"], self.floor[s])
+        if any_adaptive:  # adaptive.py step 5
+            shaped = ad.shape_allocation(
+                alloc, cap_now, sat, p["saturation_growth"], p["max_drop"],
+                p["a_min"], p["a_max"],
+            )  # fmt: skip
+            alloc = np.where(adaptive, shaped, alloc)
+
+        if not contiguous:
+            self.z_hist[s] = hist
+        self.z_count[s] = count
+        self.has_prev[s] = True
+        self.y_prev[s] = y_seen
+        self.x_post[s] = x
+        self.p_post[s] = p_post
+        self.x_prior[s] = x
+        self.p_prior[s] = p_post + w
+        self.gain[s] = gain
+        self.alloc[s] = alloc
+        return StepResult(in_force, x, alloc, gain, c.copy(), sat)
+
+
+class MimoGroup:
+    """One group of n domains estimated jointly (A = C = I, V = v I), shared parameters."""
+
+    def __init__(self, params: FilterParams, n: int) -> None:
+        if n < 1:
+            raise ValueError("a MIMO group needs at least one domain")
+        self.params = params
+        self.n = n
+        self.kind = KIND_CODES[params.filter]
+        self.reset()
+
+    def reset(self) -> None:
+        p, n = self.params, self.n
+        x0 = p.initial_estimate
+        self.x_post = np.full(n, x0)
+        self.x_prior = self.x_post.copy()
+        self.p_post = p.p0 * np.eye(n)
+        self.p_prior = (p.p0 + p.w0) * np.eye(n)
+        self.y_prev: np.ndarray | None = None
+        self.z_hist: list[np.ndarray] = []
+        self.gain = np.zeros((n, n))
+        self.alloc = np.full(n, allocate(x0, 0.0, p.c, p.a_min, p.a_max, False))
+
+    def process_noise(self) -> np.ndarray:
+        if len(self.z_hist) >= self.params.window:
+            return mimo_process_noise(np.asarray(self.z_hist))
+        return self.params.w0 * np.eye(self.n)
+
+    def step(self, y: np.ndarray) -> StepResult:
+        p = self.params
+        y = np.asarray(y, dtype=float)
+        in_force = self.alloc.copy()
+        if self.y_prev is not None:
+            self.z_hist.append(y - self.y_prev)
+            del self.z_hist[: -p.window]
+        w = self.process_noise()
+        x, p_post, k = mimo_update(
+            self.kind, self.x_prior, self.p_prior, self.p_post, y, p.v, p.theta, p.sigma
+        )
+        if p.clamp_state:
+            x = np.clip(x, 0.0, p.a_max)
+        self.alloc = allocate(x, y, p.c, p.a_min, p.a_max, p.floor_at_usage)
+        self.y_prev = y
+        self.x_post = x
+        self.x_prior = x.copy()
+        self.p_post = p_post
+        self.p_prior = p_post + w
+        self.gain = k
+        return StepResult(
+            in_force, x.copy(), self.alloc.copy(), np.diag(k).copy(),
+            np.full(self.n, p.c), np.zeros(self.n, dtype=bool),
+        )  # fmt: skip
+
+
+@dataclass(frozen=True)
+class GroupSpec:
+    name: str
+    domains: tuple[str, ...]
+    params: FilterParams
+
+
+@dataclass(frozen=True)
+class BankStep:
+    """Result of one interval, aligned arrays over the domains that were stepped."""
+
+    names: tuple[str, ...]
+    usage: np.ndarray
+    allocation_in_force: np.ndarray
+    prediction: np.ndarray
+    allocation: np.ndarray
+    gain: np.ndarray
+    c: np.ndarray
+    saturated: np.ndarray
+
+    @classmethod
+    def empty(cls) -> BankStep:
+        e = np.zeros(0)
+        return cls((), e, e, e, e, e, e, np.zeros(0, dtype=bool))
+
+
+class DomainBank:
+    """Filters keyed by domain name: SISO by default, MIMO for domains listed in a group.
+
+    Domains are added on first sight with `params_for(name)`. A group is stepped only in an
+    interval where every member has a measurement (its filter needs the whole vector); its
+    members otherwise keep their state and allocation.
+    """
+
+    def __init__(
+        self,
+        params_for: Callable[[str], FilterParams],
+        groups: Sequence[GroupSpec] = (),
+    ) -> None:
+        self._params_for = params_for
+        self._siso = SisoBank()
+        self._slot: dict[str, int] = {}
+        self._groups: dict[str, MimoGroup] = {}
+        self._group_members: dict[str, tuple[str, ...]] = {}
+        self._group_of: dict[str, tuple[str, int]] = {}
+        for g in groups:
+            self._groups[g.name] = MimoGroup(g.params, len(g.domains))
+            self._group_members[g.name] = g.domains
+            for i, d in enumerate(g.domains):
+                self._group_of[d] = (g.name, i)
+
+    def __contains__(self, name: str) -> bool:
+        return name in self._slot or name in self._group_of
+
+    def names(self) -> list[str]:
+        return [*self._slot, *self._group_of]
+
+    def _ensure(self, name: str) -> None:
+        if name not in self._slot and name not in self._group_of:
+            self._slot[name] = self._siso.add(self._params_for(name))
+
+    def reset(self, name: str) -> None:
+        """Start a domain over; a grouped domain restarts its whole group."""
+        if name in self._group_of:
+            self._groups[self._group_of[name][0]].reset()
+        elif name in self._slot:
+            self._siso.reset(self._slot[name])
+
+    def remove(self, name: str) -> None:
+        """Drop a SISO domain's state (a grouped domain's group is reset instead)."""
+        if name in self._slot:
+            self._siso.remove(self._slot.pop(name))
+        elif name in self._group_of:
+            self.reset(name)
+
+    def allocation(self, name: str) -> float:
+        """The allocation currently in force for `name` (a(1) before any measurement)."""
+        self._ensure(name)
+        if name in self._group_of:
+            g, i = self._group_of[name]
+            return float(self._groups[g].alloc[i])
+        return float(self._siso.alloc[self._slot[name]])
+
+    def step(
+        self,
+        names: Sequence[str],
+        usage: np.ndarray,
+        cap: np.ndarray | None = None,
+        throttled: np.ndarray | None = None,
+    ) -> BankStep:
+        """One interval; `cap` and `throttled` as in SisoBank.step (MIMO groups ignore them)."""
+        usage = np.asarray(usage, dtype=float)
+        siso_idx: list[int] = []
+        grouped: dict[str, dict[int, int]] = {}
+        for i, name in enumerate(names):
+            self._ensure(name)
+            if name in self._group_of:
+                g, pos = self._group_of[name]
+                grouped.setdefault(g, {})[pos] = i
+            else:
+                siso_idx.append(i)
+        order = np.asarray(siso_idx, dtype=np.int64)
+        parts = []
+        if len(order):
+            slots = np.fromiter((self._slot[names[i]] for i in order), np.int64, len(order))
+            parts.append((order, self._siso.step(
+                slots, usage[order],
+                None if cap is None else np.asarray(cap, dtype=float)[order],
+                None if throttled is None else np.asarray(throttled, dtype=float)[order],
+            )))  # fmt: skip
+        for g, positions in grouped.items():
+            group = self._groups[g]
+            if len(positions) < group.n:
+                continue
+            idx = np.asarray([positions[j] for j in range(group.n)], dtype=np.int64)
+            parts.append((idx, group.step(usage[idx])))
+        if not parts:
+            return BankStep.empty()
+        idx = np.concatenate([i for i, _ in parts])
+        cat = lambda attr: np.concatenate([getattr(r, attr) for _, r in parts])  # noqa: E731
+        return BankStep(
+            tuple(names[i] for i in idx),
+            usage[idx],
+            cat("allocation_in_force"),
+            cat("prediction"),
+            cat("allocation"),
+            cat("gain"),
+            cat("c"),
+            cat("saturated"),
+        )

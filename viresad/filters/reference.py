@@ -1,0 +1,121 @@
+"""One domain, plain Python, line by line as Algorithm 1: the executable specification.
+
+`filter: adaptive` follows the five steps in adaptive.py's docstring around its predictor.
+
+Not used by the daemon. Tests check the vectorised bank against it, and the benchmark
+measures the bank's speed-up over a loop of these.
+"""
+
+from __future__ import annotations
+
+import math
+import statistics
+
+from viresad.filters.adaptive import HINF_V_SHARE, MAD_TO_SIGMA, MIN_ERRORS
+from viresad.params import ADAPTIVE, FilterParams
+
+
+def _quantile(values: list[float], q: float) -> float:
+    """Linear-interpolation quantile of a non-empty list (numpy's default method)."""
+    ordered = sorted(values)
+    pos = q * (len(ordered) - 1)
+    lo = math.floor(pos)
+    hi = min(lo + 1, len(ordered) - 1)
+    return ordered[lo] * (1 - (pos - lo)) + ordered[hi] * (pos - lo)
+
+
+class ScalarFilter:
+    def __init__(self, params: FilterParams) -> None:
+        self.p = params
+        self.x = params.initial_estimate  # x(k|k)
+        self.P = params.p0  # P(k|k)
+        self.x_prior = self.x  # x(k+1|k)
+        self.P_prior = params.p0 + params.w0  # P(k+1|k)
+        self.y_prev: float | None = None
+        self.z: list[float] = []
+        self.gain = 0.0
+        self.allocation = min(max(self.x_prior / params.c, params.a_min), params.a_max)
+        self.r: list[float | None] = []  # adaptive: r(k), None where no headroom was needed
+        self.c = params.c
+        self.saturated = False
+
+    def step(
+        self, y: float, cap: float | None = None, throttled: float | None = None
+    ) -> tuple[float, float]:
+        """Consume y(k) (the cap in force and the throttled share, for adaptive); return
+        (x(k+1|k), a(k+1))."""
+        p = self.p
+        adaptive = p.filter == ADAPTIVE
+        cap = self.allocation if cap is None or not math.isfinite(cap) else cap
+        sat = adaptive and (
+            y >= (1 - p.saturation_margin) * cap
+            or (throttled is not None and throttled >= p.throttle_threshold)
+        )
+        y_demand = y
+        if sat:  # a lower bound: what was seen, or what was already believed
+            y = max(y, self.x_prior)
+        # 1. noise, eq. (variance)
+        if self.y_prev is not None:
+            self.z.append(y - self.y_prev)
+            self.z = self.z[-max(p.window, p.v_window if adaptive else 0) :]
+        if len(self.z) >= p.window:
+            t = p.window
+            zw = self.z[-t:]
+            mean = sum(zw) / t
+            mean_sq = sum(z * z for z in zw) / t
+            w = max(mean_sq - mean * mean, 0.0) / t
+        else:
+            w = p.w0
+        pp, v = self.P_prior, p.v
+        if adaptive and p.estimate_v and len(self.z) >= 3:
+            recent = self.z[-p.v_window :]
+            med = statistics.median(recent)
+            mad = statistics.median(abs(z - med) for z in recent)
+            v = max(p.v, (MAD_TO_SIGMA * mad) ** 2 / 2)
+            if p.predictor == "hinf" and p.theta > 0:
+                v = max(p.v, min(v, HINF_V_SHARE / p.theta))
+        # 2. update
+        kind = p.predicting
+        if sat:  # censored: nothing learnt
+            k, big_p = 0.0, pp
+        elif kind == "kalman":
+            k = pp / (pp + v)
+            big_p = (1 - k) * pp
+        elif kind == "hinf":
+            d = 1 - p.theta * pp + pp / v
+            k = pp / (v * d)
+            big_p = pp / d
+        elif kind == "mcckf":
+            big_l = math.exp(-((y - self.x_prior) ** 2 / v) / (2 * p.sigma**2))
+            k = big_l * pp / (v + big_l * pp)
+            big_p = (1 - k) ** 2 * pp + k * k * v
+        else:  # last
+            k = 1.0
+            big_p = self.P
+        x = y if sat else self.x_prior + k * (y - self.x_prior)
+        if p.clamp_state:
+            x = min(max(x, 0.0), p.a_max)
+        # headroom (adaptive step 4), from the prediction made for this interval
+        c = p.c
+        if adaptive:
+            demand = max(y_demand, cap) if sat else y_demand
+            self.r = [self.x_prior / demand if demand > p.a_min else None, *self.r]
+            self.r = self.r[: p.error_window]
+            known = [r for r in self.r if r is not None]
+            if len(known) >= MIN_ERRORS:
+                c = _quantile(known, p.target_exceedance)
+            c = min(max(c, p.c_min), p.c_max)
+        # 3. predict
+        self.x, self.P, self.gain = x, big_p, k
+        self.x_prior, self.P_prior = x, big_p + w
+        # 4. allocate, eq. (stoch4)
+        a = min(max(self.x_prior / c, p.a_min), p.a_max)
+        if p.floor_at_usage:
+            a = min(max(a, y_demand), p.a_max)
+        if adaptive:  # adaptive step 5: raise quickly, lower slowly
+            if sat:
+                a = max(a, p.saturation_growth * cap)
+            a = min(max(a, (1 - p.max_drop) * cap, p.a_min), p.a_max)
+        self.allocation, self.c, self.saturated = a, c, sat
+        self.y_prev = y
+        return self.x_prior, a
