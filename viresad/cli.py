@@ -16,8 +16,7 @@ from viresad.config import (
     ConfigError,
     load,
 )
-from viresad.filters.bank import GroupSpec
-from viresad.params import ADAPTIVE, FILTERS, FilterParams
+from viresad.params import ADAPTIVE, FILTERS, FilterParams, GroupSpec
 from viresad.replay import ORACLE, format_table, replay, summarize, write_runs_csv
 from viresad.trace import TraceError, read_trace
 

@@ -17,8 +17,7 @@ from typing import Any
 
 import yaml
 
-from viresad.filters.bank import GroupSpec
-from viresad.params import ADAPTIVE, FilterParams
+from viresad.params import ADAPTIVE, FilterParams, GroupSpec
 
 BACKENDS = ("xen", "fake", "cgroup")
 ON_EXIT = ("leave", "restore", "uncap")

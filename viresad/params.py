@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass, replace
 from typing import Any
 
 PAPER_FILTERS = ("kalman", "hinf", "mcckf", "last")
@@ -128,4 +128,10 @@ class FilterParams:
         return out
 
 
-PARAM_NAMES = tuple(f.name for f in fields(FilterParams))
+@dataclass(frozen=True)
+class GroupSpec:
+    """A MIMO group: domains estimated jointly with one set of parameters."""
+
+    name: str
+    domains: tuple[str, ...]
+    params: FilterParams

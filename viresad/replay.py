@@ -19,8 +19,8 @@ from typing import TextIO
 import numpy as np
 
 from viresad.allocation import allocate
-from viresad.filters.bank import DomainBank, GroupSpec
-from viresad.params import FilterParams
+from viresad.filters.bank import DomainBank
+from viresad.params import FilterParams, GroupSpec
 from viresad.trace import Trace, TraceError
 
 ORACLE = "oracle"

@@ -36,11 +36,24 @@ class Frame:
 
 
 @dataclass(frozen=True)
+class Throttling:
+    """CFS bandwidth counters of one domain, cumulative since its group was created."""
+
+    nr_periods: int  # enforcement periods that elapsed with runnable tasks
+    nr_throttled: int  # of those, periods in which the domain was throttled
+    throttled_s: float  # total time its tasks spent throttled
+    time_s: float  # backend clock when read
+
+
+@dataclass(frozen=True)
 class Poll:
     """What a backend learned since the previous poll."""
 
     domains: tuple[DomainInfo, ...]  # every domain known to exist now (Domain-0 included)
     frames: tuple[Frame, ...] = ()  # valid frames since the previous poll, oldest first
+    # Latest throttling counters per domain, for backends that count it (cgroup); empty
+    # for those that do not (Xen, fake): the loop then treats throttling as unknown.
+    throttling: tuple[tuple[DomainRef, Throttling], ...] = ()
 
 
 @dataclass

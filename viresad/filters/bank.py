@@ -27,7 +27,7 @@ from viresad.filters._paper import (
     siso_process_noise,
     siso_update,
 )
-from viresad.params import ADAPTIVE, FilterParams
+from viresad.params import ADAPTIVE, FilterParams, GroupSpec
 
 
 @dataclass(frozen=True)
@@ -309,13 +309,6 @@ class MimoGroup:
             in_force, x.copy(), self.alloc.copy(), np.diag(k).copy(),
             np.full(self.n, p.c), np.zeros(self.n, dtype=bool),
         )  # fmt: skip
-
-
-@dataclass(frozen=True)
-class GroupSpec:
-    name: str
-    domains: tuple[str, ...]
-    params: FilterParams
 
 
 @dataclass(frozen=True)
