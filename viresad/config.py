@@ -529,6 +529,18 @@ def build(data: Any, source: str, marks: dict[Path_, tuple[int, int]] | None = N
     return Config(**{k: v for k, v in out.items() if v is not None})
 
 
+# Changing these needs a restart; a reload keeps the running values.
+RESTART_KEYS = ("backend", "xen", "fake", "sample_period", "interval", "metrics")
+
+
+def apply_reload(running: Config, new: Config) -> tuple[Config, tuple[str, ...]]:
+    """The config a SIGHUP reload runs with: `new`, except the restart-only keys, which keep
+    their running values. Also returns the dotted names of the restart-only keys that
+    changed (the caller warns about each)."""
+    kept = {k: getattr(running, k) for k in RESTART_KEYS if getattr(new, k) != getattr(running, k)}
+    return replace(new, **kept), tuple(kept)
+
+
 def _valid_listen(listen: str) -> bool:
     host, sep, port = listen.rpartition(":")
     return bool(sep and host) and port.isdigit() and 0 <= int(port) <= 65535

@@ -12,7 +12,6 @@ import logging
 import threading
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import replace
 from typing import Protocol
 
 import numpy as np
@@ -20,7 +19,7 @@ import numpy as np
 from viresad.allocation import cap_problem, to_cap
 from viresad.backends.base import Backend, BackendError, DomainInfo, DomainRef
 from viresad.clock import Clock
-from viresad.config import Config
+from viresad.config import Config, apply_reload
 from viresad.filters.bank import BankStep, DomainBank
 from viresad.metrics import DomainStatus, Metrics, Snapshot
 from viresad.params import ADAPTIVE
@@ -33,8 +32,6 @@ ERROR_LOG_EVERY_S = 60.0
 # sender `NAME--migratedaway`: neither is a stable identity to cap.
 MIGRATION_SUFFIXES = ("--incoming", "--migratedaway")
 DETAIL_DOMAINS = 4  # up to this many domains, the interval log line lists each one
-# Changing these needs a restart; a reload keeps the running values.
-RESTART_KEYS = ("backend", "xen", "fake", "sample_period", "interval", "metrics")
 
 
 class Estimator(Protocol):
@@ -113,13 +110,10 @@ class ControlLoop:
     def apply_config(self, new: Config) -> None:
         """Take a reloaded config. Filters restart (they re-converge within a few intervals);
         caps in force are kept."""
-        kept = {}
-        for key in RESTART_KEYS:
-            if getattr(new, key) != getattr(self.config, key):
-                log.warning("reload: %s changed; restart viresad to apply it", key)
-                kept[key] = getattr(self.config, key)
         leaving_dry_run = self.config.dry_run and not new.dry_run
-        self.config = replace(new, **kept)
+        self.config, kept = apply_reload(self.config, new)
+        for key in kept:
+            log.warning("reload: %s changed; restart viresad to apply it", key)
         self._bank = self._make_estimator(self.config)
         if leaving_dry_run:  # the dry run's would-be caps were never written: read the real
             self._cap_in_force = {}
