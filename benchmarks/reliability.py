@@ -2,12 +2,12 @@
 
     python benchmarks/reliability.py [--domains 1000] [--intervals 2000] [--skip-xen]
 
-1. A soak of the control loop on the fake backend (tests/support/soak.py): `--domains` domains with
-   churn (add, remove, reboot, migrate), odd names and injected faults for `--intervals`
-   control intervals, every cap write checked; RSS sampled through the run.
+1. A soak of the control loop on the fake backend (tests/support/soak.py): `--domains`
+   domains with churn (add, remove, reboot, migrate), odd names and injected faults for
+   `--intervals` control intervals, every cap write checked; RSS sampled through the run.
 2. Every xl/xentop fault of tests/support/xen_faults.py under the real daemon on the mock tools.
-3. The invalid configurations of tests/unit/test_config.py and the malformed traces of
-   tests/unit/test_replay.py, each run through the CLI.
+3. The invalid configurations and the malformed traces of tests/support/bad_inputs.py (the
+   unit tests' cases), each run through the CLI.
 """
 
 from __future__ import annotations
@@ -25,7 +25,9 @@ from pathlib import Path
 TESTS = Path(__file__).resolve().parent.parent / "tests"
 sys.path.insert(0, str(TESTS))
 
+from support.bad_inputs import BAD_TRACES, INVALID  # noqa: E402
 from support.soak import run_soak  # noqa: E402
+from support.xen_faults import INTERVAL_S, run_faults  # noqa: E402
 
 from viresad.cli import main as cli  # noqa: E402
 
@@ -55,40 +57,47 @@ def main() -> None:
     took = time.monotonic() - t0
     rss = soak.rss_mb
     warm = rss[len(rss) // 4] if rss else 0.0
-    print(f"soak (fake backend): {soak.intervals} intervals, {soak.domain_intervals:,} "
-          f"domain-intervals, {args.domains} domains at start, {took:.0f} s")  # fmt: skip
+    print(
+        f"soak (fake backend): {soak.intervals} intervals, {soak.domain_intervals:,} "
+        f"domain-intervals, {args.domains} domains at start, {took:.0f} s"
+    )
     print(f"  churn: {dict(soak.churn)}")
     print(f"  faults injected by kind: {dict(soak.faults)}")
-    print(f"  cap writes checked: {soak.writes_checked:,}; forbidden or out-of-bounds: "
-          f"{len(soak.violations)}; crashes: {soak.crashes}")  # fmt: skip
-    print(f"  recoveries within one interval: {soak.recoveries_within_one_interval}/"
-          f"{soak.recoveries}")  # fmt: skip
-    print(f"  RSS MB after 1/4 of the run: {warm:.1f}, at the end: {rss[-1]:.1f}, "
-          f"max {max(rss):.1f}")  # fmt: skip
+    print(
+        f"  cap writes checked: {soak.writes_checked:,}; forbidden or out-of-bounds: "
+        f"{len(soak.violations)}; crashes: {soak.crashes}"
+    )
+    print(
+        f"  recoveries within one interval: {soak.recoveries_within_one_interval}/{soak.recoveries}"
+    )
+    print(
+        f"  RSS MB after 1/4 of the run: {warm:.1f}, at the end: {rss[-1]:.1f}, max {max(rss):.1f}"
+    )
 
     if not args.skip_xen:
-        from support.xen_faults import INTERVAL_S, run_faults
-
         with tempfile.TemporaryDirectory() as tmp:
             run = run_faults(Path(tmp))
         kinds = Counter(c.label.split(":")[0] for c in run.cases)
         print(f"xen faults (real daemon, mock xl/xentop): {len(run.cases)} cases {dict(kinds)}")
-        print(f"  daemon alive after every fault: {all(c.alive for c in run.cases)}; "
-              f"exit code {run.exit_code}")  # fmt: skip
+        print(
+            f"  daemon alive after every fault: {all(c.alive for c in run.cases)}; "
+            f"exit code {run.exit_code}"
+        )
         # Recovery: from the fault clearing to the right cap in force again. The interval in
         # progress may be partial, the next complete one (2 s) must be normal; xentop faults
         # add its respawn and the dropped first frame (1 s each).
         bound = 2 * INTERVAL_S + 3
         within = [c for c in run.cases if c.recovered and c.recovery_s <= bound]
-        print(f"  recovered by the first complete interval after the fault cleared: "
-              f"{len(within)}/{len(run.cases)}")  # fmt: skip
+        print(
+            f"  recovered by the first complete interval after the fault cleared: "
+            f"{len(within)}/{len(run.cases)}"
+        )
         slowest = sorted(run.cases, key=lambda c: -(c.recovery_s or 1e9))[:4]
-        print("  slowest recoveries (interval 2 s): " + "; ".join(
-            f"{c.label} {c.recovery_s:.1f} s" for c in slowest))  # fmt: skip
+        print(
+            "  slowest recoveries (interval 2 s): "
+            + "; ".join(f"{c.label} {c.recovery_s:.1f} s" for c in slowest)
+        )
         print(f"  cap calls checked: forbidden or out-of-bounds: {len(run.violations)}")
-
-    from unit.test_config import INVALID
-    from unit.test_replay import BAD_TRACES
 
     ok, n = rejected(INVALID, lambda p: ["--config", str(p), "--check"])
     print(f"invalid configs rejected with exit 2 naming the file: {ok}/{n}")

@@ -9,6 +9,7 @@ import threading
 
 import numpy as np
 import pytest
+from support.bad_inputs import BAD_TRACES
 from support.paths import DATA
 
 from viresad.cli import main
@@ -82,18 +83,6 @@ def test_invalid_parameter_is_named(capsys):
     assert "--theta" in err and "1/v" in err
     assert main(["replay", str(TRACE), "--c", "0"]) == 2
     assert "--c" in capsys.readouterr().err
-
-
-BAD_TRACES = [
-    ("", "empty file"),
-    ("time,domain\n5,a\n", "missing column(s) usage"),
-    ("time,domain,usage\n", "no data rows"),
-    ("time,domain,usage\n5,a,abc\n", ":2: usage 'abc' is not a number"),
-    ("time,domain,usage\n5,a,-3\n", ":2: negative usage"),
-    ("time,domain,usage\n5,a,nan\n", ":2: usage 'nan' is not a finite number"),
-    ("time,domain,usage\n10,a,3\n5,a,4\n", ":3: time 5 for domain 'a' is not after"),
-    ("time,domain,usage\n5,a,3,9\n", ":2: 4 fields"),
-]
 
 
 @pytest.mark.parametrize(("text", "message"), BAD_TRACES)

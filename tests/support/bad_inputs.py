@@ -1,0 +1,99 @@
+"""Inputs every front door must refuse: shared by the unit tests and benchmarks/reliability.py.
+
+INVALID: configurations `viresad --check` rejects (exit 2) with a message naming the file,
+line and key path. BAD_TRACES: traces `viresad replay` rejects (exit 2) naming the file.
+"""
+
+INVALID = [
+    # (yaml text, expected fragments of the error: key path and problem)
+    ("backend: hyperv\n", ["1:", "backend", "must be one of xen, fake"]),
+    ("bogus: 1\n", ["bogus", "unknown key"]),
+    ("controller:\n  filtr: kalman\n", ["2:", "controller.filtr", "unknown key"]),
+    ("controller:\n  c: 0\n", ["controller.c", "must be in (0, 1]"]),
+    ("controller:\n  c: 1.5\n", ["controller.c", "(0, 1]"]),
+    ("controller:\n  filter: hinf\n  theta: 1.0\n", ["controller.theta", "1/v"]),
+    ("controller:\n  v: 0\n", ["controller.v", "> 0"]),
+    ("controller:\n  p0: -1\n", ["controller.p0", "> 0"]),
+    ("controller:\n  sigma: 0\n", ["controller.sigma", "> 0"]),
+    ("controller:\n  window: 1\n", ["controller.window", "integer >= 2"]),
+    ("controller:\n  window: 2.5\n", ["controller.window", "must be an integer"]),
+    ("controller:\n  a_min: 80\n  a_max: 50\n", ["controller.a_min", "<= a_max"]),
+    ("controller:\n  x0: 500\n", ["controller.x0", "[0, a_max"]),
+    ("controller:\n  c: yes\n", ["controller.c", "must be a number, got bool"]),
+    ("controller:\n  p0: 1e3\n", ["controller.p0", "YAML 1.1 reads this as a string"]),
+    ("controller:\n  clamp_state: maybe\n", ["controller.clamp_state", "true or false"]),
+    ("controller: 5\n", ["controller", "must be a mapping"]),
+    (
+        "controller:\n  filter: adaptive\n  predictor: adaptive\n",
+        ["controller.predictor", "must be one of kalman, hinf, mcckf, last"],
+    ),
+    ("controller:\n  target_exceedance: 0\n", ["controller.target_exceedance", "(0, 0.5]"]),
+    ("controller:\n  c_min: 0.9\n  c_max: 0.8\n", ["controller.c_min", "<= c_max"]),
+    ("controller:\n  c_max: 1.2\n", ["controller.c_max", "(0, 1]"]),
+    ("controller:\n  max_drop: 0\n", ["controller.max_drop", "(0, 1]"]),
+    ("controller:\n  saturation_growth: 0.5\n", ["controller.saturation_growth", "[1, 10]"]),
+    ("controller:\n  saturation_margin: 0.5\n", ["controller.saturation_margin", "[0, 0.5)"]),
+    ("controller:\n  throttle_threshold: 0\n", ["controller.throttle_threshold", "(0, 1]"]),
+    ("controller:\n  error_window: 4\n", ["controller.error_window", "integer >= 5"]),
+    ("controller:\n  v_window: 2\n", ["controller.v_window", "integer >= 3"]),
+    ("controller:\n  estimate_v: 1\n", ["controller.estimate_v", "true or false"]),
+    (
+        "controller:\n  filter: adaptive\n  predictor: hinf\n  theta: 1.5\n",
+        ["controller.theta", "1/v"],
+    ),
+    (
+        "groups:\n  g: {domains: [a, b], filter: adaptive}\n",
+        ["groups.g.filter", "per domain (SISO) only"],
+    ),
+    ("interval: 7\nsample_period: 2\n", ["interval", "whole multiple of sample_period"]),
+    ("interval: -5\n", ["interval", "> 0"]),
+    ("backend: xen\nsample_period: 0.5\ninterval: 5\n", ["sample_period", "whole seconds"]),
+    ("xen:\n  xl: xl\n", ["xen.xl", "absolute path"]),
+    ("xen:\n  timeout_s: 0\n", ["xen.timeout_s", "> 0"]),
+    ("exclude: web\n", ["exclude", "list of domain names"]),
+    ("exclude: [web, web]\n", ["exclude.1", "listed twice"]),
+    ("exclude: [web]\ndomains:\n  web: {c: 0.5}\n", ["domains.web", "also listed in exclude"]),
+    ("groups:\n  g: {domains: [a]}\n", ["groups.g.domains", "at least 2"]),
+    ("groups:\n  g: {filter: kalman}\n", ["groups.g", "needs a 'domains' list"]),
+    (
+        "groups:\n  g: {domains: [a, b]}\n  h: {domains: [b, c]}\n",
+        ["groups.h.domains", "already in group 'g'"],
+    ),
+    ("domains:\n  a: {c: 0.5}\ngroups:\n  g: {domains: [a, b]}\n", ["own entry under domains"]),
+    ("metrics:\n  listen: localhost\n", ["metrics.listen", "HOST:PORT"]),
+    ("on_exit: explode\n", ["on_exit", "leave, restore, uncap"]),
+    ("dry_run: 1\n", ["dry_run", "true or false"]),
+    ("log_level: loud\n", ["log_level", "must be one of"]),
+    ("backend: fake\nbackend: xen\n", ["2:1", "backend", "duplicate key (first at line 1)"]),
+    ("controller:\n  c: 0.8\n  c: 0.9\n", ["3:3", "controller.c", "duplicate key"]),
+    ("fake:\n  speedup: 0\n", ["fake.speedup", "> 0"]),
+    ("fake:\n  domains:\n    web: {vcpus: 0}\n", ["fake.domains.web.vcpus", ">= 1"]),
+    (
+        "fake:\n  domains:\n    web: {demand: {model: wave}}\n",
+        ["fake.domains.web.demand.model", "must be one of"],
+    ),
+    (
+        "fake:\n  domains:\n    web: {demand: {model: constant, step_pct: 3}}\n",
+        ["fake.domains.web.demand.step_pct", "unknown key"],
+    ),
+    (
+        "fake:\n  domains:\n    web: {demand: {model: trace, path: rel.csv}}\n",
+        ["demand.path", "absolute path"],
+    ),
+    ("- a\n- b\n", ["must be a YAML mapping"]),
+    ("controller: [1, 2\n", ["not valid YAML"]),
+    ("", ["empty configuration"]),
+    ("# only a comment\n", ["empty configuration"]),
+]
+
+
+BAD_TRACES = [
+    ("", "empty file"),
+    ("time,domain\n5,a\n", "missing column(s) usage"),
+    ("time,domain,usage\n", "no data rows"),
+    ("time,domain,usage\n5,a,abc\n", ":2: usage 'abc' is not a number"),
+    ("time,domain,usage\n5,a,-3\n", ":2: negative usage"),
+    ("time,domain,usage\n5,a,nan\n", ":2: usage 'nan' is not a finite number"),
+    ("time,domain,usage\n10,a,3\n5,a,4\n", ":3: time 5 for domain 'a' is not after"),
+    ("time,domain,usage\n5,a,3,9\n", ":2: 4 fields"),
+]
