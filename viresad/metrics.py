@@ -3,12 +3,17 @@
 Per-domain state is rendered by a custom collector from an immutable snapshot the control
 loop publishes once per interval, so a scrape never sees half an update and a vanished
 domain simply disappears. The daemon's own events use ordinary Counter/Histogram objects.
+A backend with series of its own (cgroup: the CFS counters) adds its collector with
+`Metrics.add_collector`. `ErrorLog` counts backend errors and keeps their logging quiet.
 """
 
 from __future__ import annotations
 
+import logging
+import time
 from collections.abc import Iterator
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import psutil
 from prometheus_client import (
@@ -22,6 +27,13 @@ from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily
 from prometheus_client.registry import Collector
 
 from viresad import __version__
+
+if TYPE_CHECKING:
+    from viresad.backends.base import BackendError
+
+log = logging.getLogger(__name__)
+
+ERROR_LOG_EVERY_S = 60.0
 
 # `*_created` series add a timestamp per counter and nothing a dashboard of this daemon needs.
 disable_created_metrics()
@@ -37,8 +49,6 @@ class DomainStatus:
     cap_pct: int  # in force (dry run: the cap that would be written)
     gain: float
     response_time_s: float | None = None  # the fake backend's model only
-    # CFS bandwidth counters, cumulative (cgroup backend only): periods, throttled, seconds
-    throttling: tuple[int, int, float] | None = None
     c: float | None = None  # of allocation = prediction / c (adaptive: chosen per interval)
     saturated: bool | None = None  # adaptive only: usage was at the cap in force
 
@@ -104,26 +114,7 @@ class _SnapshotCollector(Collector):
             "Modelled mean response time over the last interval (fake backend only).",
             labels=["domain"],
         )
-        thr = {
-            "periods": CounterMetricFamily(
-                "viresad_domain_cfs_periods", "CFS enforcement periods (cgroup backend).",
-                labels=["domain"],
-            ),
-            "throttled": CounterMetricFamily(
-                "viresad_domain_cfs_throttled_periods",
-                "CFS periods in which the domain was throttled (cgroup backend).",
-                labels=["domain"],
-            ),
-            "seconds": CounterMetricFamily(
-                "viresad_domain_cfs_throttled_seconds",
-                "Time the domain's tasks spent throttled (cgroup backend).", labels=["domain"],
-            ),
-        }  # fmt: skip
         for d in snap.domains:
-            if d.throttling is not None:
-                thr["periods"].add_metric([d.name], d.throttling[0])
-                thr["throttled"].add_metric([d.name], d.throttling[1])
-                thr["seconds"].add_metric([d.name], d.throttling[2])
             fams["usage"].add_metric([d.name], d.usage_pct / 100.0)
             fams["pred"].add_metric([d.name], d.prediction_pct / 100.0)
             fams["cap"].add_metric([d.name], d.cap_pct / 100.0)
@@ -139,11 +130,11 @@ class _SnapshotCollector(Collector):
         yield from (f for f in (c, sat) if f.samples)
         if rt.samples:
             yield rt
-        yield from (f for f in thr.values() if f.samples)
         yield GaugeMetricFamily(
-            "viresad_domains", "Domains under control in the last interval.",
+            "viresad_domains",
+            "Domains under control in the last interval.",
             value=len(snap.domains),
-        )  # fmt: skip
+        )
         yield GaugeMetricFamily(
             "viresad_domains_stepped",
             "Domains with a measurement (filter stepped) in the last interval.",
@@ -160,13 +151,15 @@ class _ProcessCollector(Collector):
     def collect(self) -> Iterator[CounterMetricFamily | GaugeMetricFamily]:
         t = self._proc.cpu_times()
         yield CounterMetricFamily(
-            "viresad_process_cpu_seconds", "CPU time of the daemon itself (user + system).",
+            "viresad_process_cpu_seconds",
+            "CPU time of the daemon itself (user + system).",
             value=t.user + t.system,
-        )  # fmt: skip
+        )
         yield GaugeMetricFamily(
-            "viresad_process_resident_memory_bytes", "Resident memory of the daemon.",
+            "viresad_process_resident_memory_bytes",
+            "Resident memory of the daemon.",
             value=self._proc.memory_info().rss,
-        )  # fmt: skip
+        )
 
 
 class Metrics:
@@ -187,38 +180,55 @@ class Metrics:
         )
         self.intervals = Counter("viresad_control_intervals", "Control steps run.", registry=r)
         self.cap_writes = Counter(
-            "viresad_cap_writes", "Cap writes by result (ok, error, refused, dry_run).",
-            ["result"], registry=r,
-        )  # fmt: skip
-        self.backend_errors = Counter(
-            "viresad_backend_errors", "Backend (xl/xentop) errors by operation and kind.",
-            ["operation", "kind"], registry=r,
-        )  # fmt: skip
-        self.late_ticks = Counter(
-            "viresad_late_ticks", "Sampling deadlines missed because the loop ran late.",
+            "viresad_cap_writes",
+            "Cap writes by result (ok, error, refused, dry_run).",
+            ["result"],
             registry=r,
-        )  # fmt: skip
+        )
+        self.backend_errors = Counter(
+            "viresad_backend_errors",
+            "Backend (xl/xentop) errors by operation and kind.",
+            ["operation", "kind"],
+            registry=r,
+        )
+        self.late_ticks = Counter(
+            "viresad_late_ticks",
+            "Sampling deadlines missed because the loop ran late.",
+            registry=r,
+        )
         self.step_duration = Histogram(
-            "viresad_control_step_duration_seconds", "Duration of one control step.",
+            "viresad_control_step_duration_seconds",
+            "Duration of one control step.",
             buckets=(0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5),
             registry=r,
-        )  # fmt: skip
+        )
         self.subsystem_duration = Gauge(
-            "viresad_subsystem_duration_seconds", "Duration of the subsystem's last run.",
-            ["subsystem"], registry=r,
-        )  # fmt: skip
+            "viresad_subsystem_duration_seconds",
+            "Duration of the subsystem's last run.",
+            ["subsystem"],
+            registry=r,
+        )
         self.subsystem_success = Gauge(
-            "viresad_subsystem_success", "Whether the subsystem's last run succeeded (1) or not.",
-            ["subsystem"], registry=r,
-        )  # fmt: skip
+            "viresad_subsystem_success",
+            "Whether the subsystem's last run succeeded (1) or not.",
+            ["subsystem"],
+            registry=r,
+        )
         self.last_control = Gauge(
             "viresad_last_control_timestamp_seconds",
-            "Unix time of the last completed control step.", registry=r,
-        )  # fmt: skip
-        self.config_reloads = Counter(
-            "viresad_config_reloads", "SIGHUP reloads by result (ok, invalid).", ["result"],
+            "Unix time of the last completed control step.",
             registry=r,
-        )  # fmt: skip
+        )
+        self.config_reloads = Counter(
+            "viresad_config_reloads",
+            "SIGHUP reloads by result (ok, invalid).",
+            ["result"],
+            registry=r,
+        )
+
+    def add_collector(self, collector: Collector) -> None:
+        """Register a backend's own series (e.g. the cgroup backend's CFS counters)."""
+        self.registry.register(collector)
 
     def publish(self, snapshot: Snapshot) -> None:
         self._snapshots.publish(snapshot)
@@ -226,6 +236,30 @@ class Metrics:
     def subsystem(self, name: str, ok: bool, duration_s: float) -> None:
         self.subsystem_success.labels(name).set(1.0 if ok else 0.0)
         self.subsystem_duration.labels(name).set(duration_s)
+
+
+class ErrorLog:
+    """Counts backend errors and logs each (operation, kind) at most once a minute, so a
+    failing tool does not flood the journal while the counters keep every occurrence."""
+
+    def __init__(self, metrics: Metrics) -> None:
+        self._metrics = metrics
+        self._logged_at: dict[tuple[str, str], float] = {}
+
+    def backend_error(self, err: BackendError) -> None:
+        self._metrics.backend_errors.labels(err.operation, err.kind).inc()
+        self.rate_limited(err.operation, err.kind, str(err))
+
+    def rate_limited(self, operation: str, kind: str, message: str) -> bool:
+        """Log once per operation and kind per minute; True when this one was logged."""
+        now = time.monotonic()
+        key = (operation, kind)
+        last = self._logged_at.get(key)
+        if last is None or now - last >= ERROR_LOG_EVERY_S:
+            self._logged_at[key] = now
+            log.error("%s", message)
+            return True
+        return False
 
 
 def serve(metrics: Metrics, host: str, port: int):  # -> (server, thread)

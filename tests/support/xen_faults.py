@@ -16,7 +16,7 @@ from pathlib import Path
 from support.daemon_proc import DaemonProcess
 from support.mock_xen import mockxen
 from support.paths import MOCK_XEN
-from viresad.allocation import to_cap
+from viresad.caps import to_cap
 
 MOCK_DIR = MOCK_XEN
 

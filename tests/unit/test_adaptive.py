@@ -1,11 +1,12 @@
 """viresad's adaptive controller (adaptive.py): saturation, censoring, headroom, move limits."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from support.scripted import ScriptedBackend, interval
 
-from viresad.backends.base import DomainRef
-from viresad.backends.cgroup import Throttling
+from viresad.backends.base import Throttling
 from viresad.clock import ManualClock
 from viresad.config import Config
 from viresad.filters import adaptive as ad
@@ -148,11 +149,8 @@ class CensoringBackend(ScriptedBackend):
             self.usage[ref] = min(d, cap)
             self.periods += 10
             self.throttled += 10 if d > cap else 0
-        return super().poll()
-
-    def throttling(self):
-        return {ref: Throttling(self.periods, self.throttled, 0.0, self.clock.now())
-                for ref in self.demand}  # fmt: skip
+        counters = Throttling(self.periods, self.throttled, 0.0, self.clock.now())
+        return replace(super().poll(), throttling=tuple((r, counters) for r in self.demand))
 
 
 def intervals_to_cover(filter_name: str) -> tuple[int, list]:
@@ -179,15 +177,3 @@ def test_closed_loop_a_censored_step_is_caught_faster():
     assert n_adaptive < n_kalman
     assert snaps[0].saturated is True  # the loop passed the cap in force and the throttling
     assert snaps[0].c is not None
-
-
-def test_throttled_share_is_per_interval_from_cumulative_counters():
-    clock = ManualClock()
-    loop = ControlLoop(Config(controller=ADAPTIVE), ScriptedBackend(clock), clock,
-                       Metrics(process=False))  # fmt: skip
-    ref = DomainRef("web", 3)
-    first = loop._throttled_share([ref], {ref: Throttling(100, 10, 0.5, 0.0)})
-    assert np.isnan(first[0])  # no earlier reading: unknown, not zero
-    share = loop._throttled_share([ref], {ref: Throttling(200, 60, 1.5, 5.0)})
-    assert share[0] == pytest.approx(0.5)
-    assert np.isnan(loop._throttled_share([ref], {})[0])  # a backend without counters

@@ -3,11 +3,14 @@
 import os
 
 from prometheus_client import generate_latest
+from prometheus_client.core import CounterMetricFamily
 from prometheus_client.parser import text_string_to_metric_families
+from prometheus_client.registry import Collector
 from support.paths import DATA
 
 from viresad import __version__
-from viresad.metrics import DomainStatus, Metrics, Snapshot
+from viresad.backends.base import BackendError
+from viresad.metrics import DomainStatus, ErrorLog, Metrics, Snapshot
 
 GOLDEN = DATA / "metrics.golden"
 
@@ -16,16 +19,16 @@ def render() -> str:
     m = Metrics(process=False)
     m.publish(
         Snapshot(
-            7, 35.0,
+            7,
+            35.0,
             (
                 DomainStatus("db", 4, "mcckf", 20.0, 21.5, 27, 0.8, None),
                 DomainStatus("web", 3, "hinf", 40.0, 41.0, 51, 1.25, 0.25, c=0.8),
-                DomainStatus("api", 5, "adaptive", 30.0, 30.5, 40, 0.4, c=0.875,
-                             saturated=True),
+                DomainStatus("api", 5, "adaptive", 30.0, 30.5, 40, 0.4, c=0.875, saturated=True),
             ),
             stepped=2,
         )
-    )  # fmt: skip
+    )
     m.samples.inc(10)
     m.intervals.inc(2)
     m.cap_writes.labels("ok").inc(3)
@@ -56,3 +59,26 @@ def test_process_metrics_present():
     m = Metrics()
     assert m.registry.get_sample_value("viresad_process_resident_memory_bytes") > 0
     assert m.registry.get_sample_value("viresad_process_cpu_seconds_total") > 0
+
+
+def test_a_backend_adds_its_own_series():
+    class Extra(Collector):
+        def collect(self):
+            fam = CounterMetricFamily("viresad_extra", "A backend's own.", labels=["domain"])
+            fam.add_metric(["web"], 3.0)
+            yield fam
+
+    m = Metrics(process=False)
+    m.add_collector(Extra())
+    assert m.registry.get_sample_value("viresad_extra_total", {"domain": "web"}) == 3.0
+
+
+def test_error_log_counts_every_error_and_logs_the_first(caplog):
+    m = Metrics(process=False)
+    errors = ErrorLog(m)
+    with caplog.at_level("ERROR"):
+        for _ in range(3):
+            errors.backend_error(BackendError("poll", "timeout", "xentop timed out"))
+    labels = {"operation": "poll", "kind": "timeout"}
+    assert m.registry.get_sample_value("viresad_backend_errors_total", labels) == 3
+    assert [r.getMessage() for r in caplog.records] == ["poll/timeout: xentop timed out"]

@@ -1,0 +1,154 @@
+"""Which domains are controlled, and what they measured in the running interval.
+
+Each poll tells which domains exist; a domain is tracked by name and controlled while it
+is the same instance (DomainRef: a reboot keeps the name, not the domid). Samples are
+added up per domain until the interval ends; throttling counters are kept as last read,
+and turned into a per-interval throttled share at each control step.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Collection, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from viresad.backends.base import DomainInfo, DomainRef, Poll, Throttling
+
+log = logging.getLogger(__name__)
+
+DOM0_ID = 0
+# xl names a domain being received `NAME--incoming` (renamed to NAME when done) and the
+# sender `NAME--migratedaway`: neither is a stable identity to cap.
+MIGRATION_SUFFIXES = ("--incoming", "--migratedaway")
+
+
+@dataclass(frozen=True)
+class Observed:
+    """What one poll changed: the usage samples taken, the domains forgotten."""
+
+    samples: int
+    forgotten: tuple[DomainInfo, ...]
+
+
+@dataclass(frozen=True, eq=False)
+class Measured:
+    """The running interval's mean usage of every tracked domain with a sample."""
+
+    infos: tuple[DomainInfo, ...]
+    usage_pct: np.ndarray
+
+    @property
+    def names(self) -> list[str]:
+        return [info.ref.name for info in self.infos]
+
+    @property
+    def refs(self) -> list[DomainRef]:
+        return [info.ref for info in self.infos]
+
+
+class DomainTracker:
+    def __init__(self, exclude: Collection[str] = frozenset()) -> None:
+        self._exclude = frozenset(exclude)
+        self._identity: dict[str, DomainInfo] = {}  # controlled name -> current instance
+        self._sum: dict[str, float] = {}
+        self._count: dict[str, int] = {}
+        self._rt_sum: dict[str, float] = {}
+        self._rt_count: dict[str, int] = {}
+        self._throttling: dict[DomainRef, Throttling] = {}  # latest read, current domains
+        self._throttle_seen: dict[DomainRef, Throttling] = {}  # as of the last interval
+
+    def controllable(self, name: str, domid: int) -> bool:
+        """Domain-0, excluded domains and domains mid-migration are never controlled."""
+        return (
+            domid != DOM0_ID and name not in self._exclude and not name.endswith(MIGRATION_SUFFIXES)
+        )
+
+    def set_exclude(self, exclude: Collection[str]) -> tuple[DomainInfo, ...]:
+        """Take a new exclude list; returns the domains no longer controlled (forgotten)."""
+        self._exclude = frozenset(exclude)
+        gone = [
+            i for i in self._identity.values() if not self.controllable(i.ref.name, i.ref.domid)
+        ]
+        return tuple(self._forget(info.ref.name) for info in gone)
+
+    def observe(self, poll: Poll) -> Observed:
+        """Track the domains of one poll, then add its samples to the running interval."""
+        forgotten = self._track(poll.domains)
+        n = 0
+        for frame in poll.frames:
+            for ref, usage in frame.usage_pct:
+                if self._is_current(ref):
+                    self._sum[ref.name] = self._sum.get(ref.name, 0.0) + usage
+                    self._count[ref.name] = self._count.get(ref.name, 0) + 1
+                    n += 1
+            for ref, rt in frame.response_time_s:
+                if self._is_current(ref):
+                    self._rt_sum[ref.name] = self._rt_sum.get(ref.name, 0.0) + rt
+                    self._rt_count[ref.name] = self._rt_count.get(ref.name, 0) + 1
+        self._throttling.update((r, t) for r, t in poll.throttling if self._is_current(r))
+        return Observed(n, forgotten)
+
+    def _is_current(self, ref: DomainRef) -> bool:
+        info = self._identity.get(ref.name)
+        return info is not None and info.ref == ref
+
+    def _track(self, domains: tuple[DomainInfo, ...]) -> tuple[DomainInfo, ...]:
+        present = {d.ref.name: d for d in domains if self.controllable(d.ref.name, d.ref.domid)}
+        forgotten = []
+        for name, info in list(self._identity.items()):
+            now = present.get(name)
+            if now is None:
+                log.info("domain %s (domid %d) vanished: state dropped", name, info.ref.domid)
+                forgotten.append(self._forget(name))
+            elif now.ref != info.ref:
+                log.info("domain %s restarted as domid %d: filter starts over", name, now.ref.domid)
+                forgotten.append(self._forget(name))
+        self._identity.update(present)  # new domains, and vCPU counts that changed
+        return tuple(forgotten)
+
+    def _forget(self, name: str) -> DomainInfo:
+        info = self._identity.pop(name)
+        for acc in (self._sum, self._count, self._rt_sum, self._rt_count):
+            acc.pop(name, None)
+        self._throttling.pop(info.ref, None)
+        return info
+
+    def info(self, name: str) -> DomainInfo:
+        return self._identity[name]
+
+    def refs(self) -> set[DomainRef]:
+        return {info.ref for info in self._identity.values()}
+
+    def measured(self) -> Measured:
+        names = [n for n in self._count if n in self._identity]
+        usage = np.array([self._sum[n] / self._count[n] for n in names])
+        return Measured(tuple(self._identity[n] for n in names), usage)
+
+    def response_time_s(self, name: str) -> float | None:
+        """The interval's mean response time (fake backend only), None without samples."""
+        if not self._rt_count.get(name):
+            return None
+        return self._rt_sum[name] / self._rt_count[name]
+
+    def throttled_share(self, refs: Sequence[DomainRef]) -> np.ndarray:
+        """Per domain, the share of CFS periods throttled since the last interval (NaN where
+        the backend does not count throttling, or for a domain's first interval)."""
+        share = np.full(len(refs), np.nan)
+        now = self._throttling
+        if not now and not self._throttle_seen:  # a backend without counters (Xen, fake)
+            return share
+        for i, ref in enumerate(refs):
+            current, before = now.get(ref), self._throttle_seen.get(ref)
+            if current is not None and before is not None:
+                periods = current.nr_periods - before.nr_periods
+                if periods > 0:
+                    share[i] = (current.nr_throttled - before.nr_throttled) / periods
+        self._throttle_seen = dict(now)
+        return share
+
+    def end_interval(self) -> None:
+        """Start the next interval's accumulation (throttling counters are cumulative)."""
+        for acc in (self._sum, self._count, self._rt_sum, self._rt_count):
+            acc.clear()
