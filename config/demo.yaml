@@ -1,7 +1,8 @@
 # viresad on a simulated host: no Xen needed. `viresad --config config/demo.yaml`
 # Two guests follow the paper's workload WL1 (700 clients, +500 during samples 10-25 and
-# 30-45), a third a sine under `filter: adaptive`; the simulated clock runs 5x faster than real time, so a control
-# interval (5 simulated seconds) passes every second.
+# 30-45), a third a sine under `filter: adaptive`; the simulated clock runs 5x faster than
+# real time, so a control interval (5 simulated seconds) passes every second.
+# Every key, its default and range: docs/configuration.md.
 backend: fake
 fake:
   speedup: 5

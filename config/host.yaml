@@ -1,4 +1,5 @@
-# viresad on a Xen Dom0. Install as /etc/viresad/host.yaml; see README "Running on Xen".
+# viresad on a Xen Dom0. Install as /etc/viresad/host.yaml; see docs/operating.md.
+# Every key, its default and range: docs/configuration.md.
 # Units: percent of ONE physical CPU (100 = one pCPU; a 2-vCPU guest ranges 0..200).
 
 backend: xen
@@ -10,32 +11,33 @@ xen:
 sample_period: 1              # seconds between xentop frames (whole seconds)
 interval: 5                   # seconds per control step (a multiple of sample_period)
 
-# Defaults for every guest (the paper's values).
+# Defaults for every guest (the paper's values; each line is its key's declaration).
 controller:
-  filter: mcckf               # kalman | hinf | mcckf | last | adaptive (README)
-  p0: 10                      # initial error covariance, %^2
-  w0: 4                       # process noise until `window` intervals exist, %^2
-  v: 1                        # measurement noise, %^2
-  window: 5                   # T, intervals in the process-noise window
-  theta: 0.7                  # hinf only; must be < 1/v
-  sigma: 100                  # mcckf only, kernel size in %
-  c: 0.8                      # cap = prediction / c (25 % headroom)
-  a_min: 20                   # never cap below this
-  a_max: 100                  # never cap above this (and never above 100 x max vCPUs)
-  clamp_state: true           # keep the estimate within [0, a_max]
-  floor_at_usage: false       # true: never cap below the usage just measured
-  # filter: adaptive only (viresad's controller; README "viresad's own controller")
-  predictor: kalman           # the paper's filter that predicts
-  target_exceedance: 0.05     # wanted share of intervals whose usage reaches the cap
-  error_window: 24            # intervals of prediction errors behind the choice of c
-  c_min: 0.5                  # c is chosen in [c_min, c_max]
-  c_max: 0.85
-  estimate_v: true            # V from the recent spread of usage (never below v)
-  v_window: 24
-  saturation_margin: 0.1      # usage >= 90 % of the cap: saturated (demand unknown)
-  throttle_threshold: 0.5     # cgroup backend: this share of CFS periods throttled
-  saturation_growth: 1.5      # a saturated guest's next cap >= 1.5 x its cap
-  max_drop: 0.5               # a cap falls by at most half per interval
+  filter: mcckf               # the paper's filter that predicts usage, or adaptive (viresad's own)
+  p0: 10                      # initial error covariance P(0|0) [%^2]
+  w0: 4                       # process noise W used until `window` differences exist [%^2]
+  v: 1                        # measurement noise V [%^2]
+  window: 5                   # T, the length of the process-noise sliding window [intervals]
+  theta: 0.7                  # H-infinity bound (J < 1/theta); < 1/v when hinf predicts
+  sigma: 100                  # MCC-KF Gaussian kernel size [%]
+  c: 0.8                      # allocation = prediction / c (0.8: 25 % headroom)
+  a_min: 20                   # lowest allocation, at most a_max [%]
+  a_max: 100                  # highest allocation (never above 100 x the domain's vCPUs either) [%]
+  x0: null                    # initial estimate, at most a_max; null: a_max (first cap = a_max) [%]
+  clamp_state: true           # keep the posterior estimate in [0, a_max]
+  floor_at_usage: false       # never allocate below the usage just measured (authors' code)
+  # filter: adaptive only (viresad's controller; docs/research.md)
+  predictor: kalman           # adaptive: the paper's filter that predicts
+  estimate_v: true            # adaptive: V from the recent spread of usage, never below `v`
+  v_window: 24                # adaptive: usage differences behind the V estimate [intervals]
+  target_exceedance: 0.05     # adaptive: wanted share of intervals whose usage reaches the cap
+  error_window: 24            # adaptive: prediction errors behind the choice of c [intervals]
+  c_min: 0.5                  # adaptive: most headroom, allocation <= prediction / c_min; <= c_max
+  c_max: 0.85                 # adaptive: least headroom, allocation >= prediction / c_max
+  saturation_margin: 0.1      # adaptive: usage >= (1 - margin) x cap counts as saturated
+  throttle_threshold: 0.5     # adaptive, cgroup backend: throttled share of CFS periods => saturated
+  saturation_growth: 1.5      # adaptive: a saturated domain's next cap >= growth x cap in force
+  max_drop: 0.5               # adaptive: a cap falls by at most this share of itself per interval
 
 # Per-guest overrides, by xl domain name.
 domains: {}

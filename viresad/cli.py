@@ -6,17 +6,12 @@ import argparse
 import json
 import sys
 from collections.abc import Sequence
-from dataclasses import replace
+from dataclasses import fields, replace
 
 from viresad import __version__
-from viresad.config import (
-    ADAPTIVE_GROUP_MESSAGE,
-    GROUP_DEFAULT_THETA,
-    Config,
-    ConfigError,
-    load,
-)
-from viresad.params import ADAPTIVE, FILTERS, FilterParams, GroupSpec
+from viresad.config import Config, ConfigError, load
+from viresad.declare import declaration, default, scalar
+from viresad.params import FILTERS, FilterParams, GroupSpec, group_params
 from viresad.replay import ORACLE, format_table, replay, summarize, write_runs_csv
 from viresad.trace import TraceError, read_trace
 
@@ -50,47 +45,7 @@ def _parser() -> argparse.ArgumentParser:
         metavar="FILE",
         help="take controller:, domains: and groups: from this daemon config",
     )
-    rp.add_argument("--filter", choices=FILTERS, help="filter for every domain")
-    for flag, kind, what in (
-        ("--theta", float, "H-infinity bound theta"),
-        ("--sigma", float, "MCC-KF kernel size, %%"),
-        ("--c", float, "utilisation/allocation ratio c (allocation = prediction / c)"),
-        ("--window", int, "process-noise window T, intervals"),
-        ("--p0", float, "initial error covariance, %%^2"),
-        ("--w0", float, "initial process noise, %%^2"),
-        ("--v", float, "measurement noise, %%^2"),
-        ("--a-min", float, "minimum allocation, %% of one pCPU"),
-        ("--a-max", float, "maximum allocation, %% of one pCPU"),
-        ("--x0", float, "initial estimate (default a_max)"),
-        ("--predictor", str, "adaptive: the paper's filter that predicts (default kalman)"),
-        ("--target-exceedance", float, "adaptive: wanted share of intervals at the cap"),
-        ("--error-window", int, "adaptive: intervals of errors behind the choice of c"),
-        ("--v-window", int, "adaptive: intervals of differences behind the V estimate"),
-        ("--c-min", float, "adaptive: smallest c (most headroom)"),
-        ("--c-max", float, "adaptive: largest c (least headroom)"),
-        ("--saturation-margin", float, "adaptive: usage >= (1 - margin) cap is saturated"),
-        ("--saturation-growth", float, "adaptive: a saturated cap grows at least this much"),
-        ("--max-drop", float, "adaptive: largest fall of a cap per interval (fraction)"),
-    ):
-        rp.add_argument(flag, type=kind, help=what)
-    rp.add_argument(
-        "--clamp-state",
-        action=argparse.BooleanOptionalAction,
-        default=None,
-        help="clamp the posterior estimate to [0, a_max] (default on)",
-    )
-    rp.add_argument(
-        "--floor-at-usage",
-        action=argparse.BooleanOptionalAction,
-        default=None,
-        help="never allocate below the usage just measured (default off)",
-    )
-    rp.add_argument(
-        "--estimate-v",
-        action=argparse.BooleanOptionalAction,
-        default=None,
-        help="adaptive: estimate V from the recent spread of usage (default on)",
-    )
+    _add_param_flags(rp)
     rp.add_argument(
         "--group",
         action="append",
@@ -107,9 +62,10 @@ def _parser() -> argparse.ArgumentParser:
     rp.add_argument("--format", choices=("text", "json"), default="text")
 
     ex = sub.add_parser(
-        "experiment", allow_abbrev=False,
+        "experiment",
+        allow_abbrev=False,
         help="the paper's closed-loop comparison of controllers (simulated host)",
-    )  # fmt: skip
+    )
     ex.add_argument("--workload", choices=("wl1", "wl2"), default="wl1")
     ex.add_argument(
         "--filters",
@@ -129,17 +85,40 @@ def _parser() -> argparse.ArgumentParser:
     return parser
 
 
-_FLAG_PARAMS = ("theta", "sigma", "c", "window", "p0", "w0", "v", "a_min", "a_max", "x0",
-                "clamp_state", "floor_at_usage", "predictor", "target_exceedance",
-                "error_window", "v_window", "c_min", "c_max", "saturation_margin",
-                "saturation_growth", "max_drop", "estimate_v")  # fmt: skip
+def _add_param_flags(parser: argparse.ArgumentParser) -> None:
+    """One flag per declared controller parameter: --a-min for a_min, a bool as --x/--no-x."""
+    group = parser.add_argument_group(
+        "controller parameters",
+        "override every domain's and group's value (from --config, else the defaults shown; "
+        "docs/configuration.md)",
+    )
+    for f in fields(FilterParams):
+        kind, _ = scalar(f)
+        d = declaration(f)
+        value = default(f)
+        shown = _shown(value) + (f" {d['unit']}" if d["unit"] and value is not None else "")
+        text = f"{d['help']} (default {shown})".replace("%", "%%")
+        flag = f"--{f.name.replace('_', '-')}"
+        if kind is bool:
+            group.add_argument(flag, action=argparse.BooleanOptionalAction, help=text)
+        else:
+            group.add_argument(flag, type=kind, choices=d["choices"] or None, help=text)
+
+
+def _shown(value: object) -> str:
+    if isinstance(value, bool):
+        return "on" if value else "off"
+    if isinstance(value, float):
+        return f"{value:g}"
+    return "none" if value is None else str(value)
+
+
+_PARAMS = tuple(f.name for f in fields(FilterParams))
 
 
 def _replay_plan(args: argparse.Namespace, config: Config) -> tuple[list[str], Config]:
-    overrides = {k: getattr(args, k) for k in _FLAG_PARAMS if getattr(args, k) is not None}
-    if args.filter:
-        overrides["filter"] = args.filter
-    filters = [args.filter or config.controller.filter]
+    overrides = {k: getattr(args, k) for k in _PARAMS if getattr(args, k) is not None}
+    filters = [overrides.get("filter", config.controller.filter)]
     if args.compare:
         filters = [f.strip() for f in args.compare.split(",") if f.strip()]
         unknown = [f for f in filters if f not in (*FILTERS, ORACLE)]
@@ -148,9 +127,9 @@ def _replay_plan(args: argparse.Namespace, config: Config) -> tuple[list[str], C
                 f"--compare: unknown filter(s) {', '.join(unknown) or '(none)'}; "
                 f"choose from {', '.join((*FILTERS, ORACLE))}"
             )
-    controller = config.controller.with_overrides(overrides)
-    domains = {d: p.with_overrides(overrides) for d, p in config.domains.items()}
-    groups = [replace(g, params=g.params.with_overrides(overrides)) for g in config.groups]
+    controller = replace(config.controller, **overrides)
+    domains = {d: replace(p, **overrides) for d, p in config.domains.items()}
+    groups = [replace(g, params=replace(g.params, **overrides)) for g in config.groups]
     taken = {d for g in groups for d in g.domains}
     for spec in args.group:
         name, sep, members = spec.partition("=")
@@ -162,21 +141,16 @@ def _replay_plan(args: argparse.Namespace, config: Config) -> tuple[list[str], C
                 f"--group {spec!r}: {', '.join(sorted(taken & set(doms)))} already in a group"
             )
         taken |= set(doms)
-        base = (
-            controller if "theta" in overrides else replace(controller, theta=GROUP_DEFAULT_THETA)
-        )
-        groups.append(GroupSpec(name, doms, base))
+        groups.append(GroupSpec(name, doms, group_params(config.controller, overrides)))
     for f in filters:
-        checks: list[tuple[str, FilterParams]] = [("controller", controller)]
-        checks += [(f"domain {d}", p) for d, p in domains.items()]
-        checks += [(f"group {g.name}", g.params) for g in groups]
-        for what, params in checks:
+        checks: list[tuple[str, FilterParams, bool]] = [("controller", controller, False)]
+        checks += [(f"domain {d}", p, False) for d, p in domains.items()]
+        checks += [(f"group {g.name}", g.params, True) for g in groups]
+        for what, params, grouped in checks:
             candidate = params if f == ORACLE else replace(params, filter=f)
-            for name, message in candidate.problems():
+            for name, message in candidate.problems(grouped=grouped):
                 flag = f"--{name.replace('_', '-')}" if name in overrides else name
                 raise UsageError(f"{what}: {flag} {message}")
-            if what.startswith("group") and candidate.filter == ADAPTIVE:
-                raise UsageError(f"{what}: {ADAPTIVE_GROUP_MESSAGE}")
     plan = replace(config, controller=controller, domains=domains, groups=tuple(groups))
     return filters, plan
 

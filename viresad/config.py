@@ -17,14 +17,12 @@ from typing import Any
 
 import yaml
 
-from viresad.params import ADAPTIVE, FilterParams, GroupSpec
+from viresad.params import FilterParams, GroupSpec, group_params
 
 BACKENDS = ("xen", "fake", "cgroup")
 ON_EXIT = ("leave", "restore", "uncap")
 LOG_LEVELS = ("debug", "info", "warning", "error")
 DEMAND_MODELS = ("constant", "step", "sine", "trace", "wl1", "wl2")
-# MIMO groups use the paper's MIMO H-infinity bound unless the group sets theta itself.
-GROUP_DEFAULT_THETA = 0.1
 
 
 class ConfigError(Exception):
@@ -294,17 +292,15 @@ def _looks_numeric(text: str) -> bool:
 
 
 FILTER_KEYS = tuple(f.name for f in fields(FilterParams))
-ADAPTIVE_GROUP_MESSAGE = (
-    "filter adaptive is per domain (SISO) only; give a MIMO group one of the paper's filters"
-)
 
 
 def _filter_params(
-    chk: _Check, raw: dict[str, Any], path: Path_, base: FilterParams
+    chk: _Check, raw: dict[str, Any], path: Path_, base: FilterParams, grouped: bool = False
 ) -> FilterParams:
+    """`base` with the values of `raw` (a group's: `group_params`), every problem reported."""
     values = chk.dataclass_fields(FilterParams, raw, path)
-    params = base.with_overrides(values)
-    for name, message in params.problems():
+    params = group_params(base, values) if grouped else replace(base, **values)
+    for name, message in params.problems(grouped=grouped):
         chk.err((*path, name) if name in raw else path, f"{name} {message}")
     return params
 
@@ -501,10 +497,8 @@ def build(data: Any, source: str, marks: dict[Path_, tuple[int, int]] | None = N
                     )
                 if d in exclude:
                     chk.err((*p, "domains"), f"{d!r} is excluded")
-            base = controller if "theta" in sec else replace(controller, theta=GROUP_DEFAULT_THETA)
-            params = _filter_params(chk, {k: v for k, v in sec.items() if k != "domains"}, p, base)
-            if params.filter == ADAPTIVE:
-                chk.err((*p, "filter") if "filter" in sec else p, ADAPTIVE_GROUP_MESSAGE)
+            own = {k: v for k, v in sec.items() if k != "domains"}
+            params = _filter_params(chk, own, p, controller, grouped=True)
             groups.append(GroupSpec(gname, tuple(members), params))
     out["groups"] = tuple(groups)
 

@@ -1,15 +1,23 @@
 """Declare a setting once, on its dataclass field: default, help, unit, allowed values.
 
-Validation (config.py), the command-line flags (cli.py) and docs/configuration.md all read
-this metadata, so none of them restates a default, a range or a help text. `restart` marks
-a key that a SIGHUP reload cannot change (the running value is kept, with a warning).
+Validation (config.py, params.py), the command-line flags (cli.py) and
+docs/configuration.md (configdoc.py) all read this metadata, so none of them restates a
+default, a range or a help text. `restart` marks a key that a SIGHUP reload cannot change
+(the running value is kept, with a warning).
+
+The type of a setting is its field annotation: bool, int, float or str, optionally
+`| None`. `check` reports a value outside the declared type, choices or range with the
+same wording everywhere ("must be in (0, 1], got 1.5").
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import MISSING, Field, field
 from typing import Any
+
+SCALARS: dict[str, type] = {"bool": bool, "int": int, "float": float, "str": str}
 
 
 def setting(
@@ -54,3 +62,91 @@ def declaration(f: Field) -> dict[str, Any]:
         "restart": False,
         **f.metadata,
     }
+
+
+def scalar(f: Field) -> tuple[type | None, bool]:
+    """(bool, int, float or str, or None for any other annotation; whether None is allowed)."""
+    text = f.type if isinstance(f.type, str) else getattr(f.type, "__name__", str(f.type))
+    parts = [p.strip() for p in text.split("|")]
+    rest = [p for p in parts if p != "None"]
+    return (SCALARS.get(rest[0]) if len(rest) == 1 else None), len(rest) < len(parts)
+
+
+def default(f: Field) -> Any:
+    """The field's default value (MISSING if it has none)."""
+    if f.default_factory is not MISSING:
+        return f.default_factory()
+    return f.default
+
+
+def bounds(f: Field) -> str:
+    """The declared numeric range: "(0, 1]", "> 0", ">= 2", or "" when unbounded."""
+    d = declaration(f)
+    lo, hi = d["minimum"], d["maximum"]
+    if lo is not None and hi is not None:
+        left, right = "(" if d["min_open"] else "[", ")" if d["max_open"] else "]"
+        return f"{left}{lo:g}, {hi:g}{right}"
+    if lo is not None:
+        return f"{'>' if d['min_open'] else '>='} {lo:g}"
+    if hi is not None:
+        return f"{'<' if d['max_open'] else '<='} {hi:g}"
+    return ""
+
+
+def allowed(f: Field) -> str:
+    """What a value may be, for a reader: choices, type and range (the docs' "range")."""
+    d = declaration(f)
+    kind, optional = scalar(f)
+    if d["choices"]:
+        text = ", ".join(d["choices"])
+    elif kind is bool:
+        text = "true or false"
+    elif kind is int:
+        text = f"integer {bounds(f)}".strip()
+    elif kind is float:
+        text = bounds(f) or "number"
+    else:
+        text = kind.__name__ if kind else ""
+    return f"{text} or null" if optional else text
+
+
+def _two_sided(f: Field) -> bool:
+    d = declaration(f)
+    return d["minimum"] is not None and d["maximum"] is not None
+
+
+def _in_range(f: Field, value: float) -> bool:
+    d = declaration(f)
+    lo, hi = d["minimum"], d["maximum"]
+    ok = lo is None or (value > lo if d["min_open"] else value >= lo)
+    return ok and (hi is None or (value < hi if d["max_open"] else value <= hi))
+
+
+def check(f: Field, value: Any) -> str | None:
+    """What is wrong with `value` for the declared field `f`, or None when it is allowed."""
+    d = declaration(f)
+    kind, optional = scalar(f)
+    if value is None and optional:
+        return None
+    if d["choices"]:
+        if value not in d["choices"]:
+            return f"must be one of {', '.join(d['choices'])}, got {value!r}"
+        return None
+    if kind is bool and not isinstance(value, bool):
+        return f"must be true or false, got {value!r}"
+    if kind is int:
+        ok = isinstance(value, int) and not isinstance(value, bool) and _in_range(f, value)
+        if not ok:
+            b = bounds(f)
+            where = f" in {b}" if _two_sided(f) else f" {b}" if b else ""
+            return f"must be an integer{where}, got {value!r}"
+    if kind is float:
+        number = isinstance(value, int | float) and not isinstance(value, bool)
+        if not (number and math.isfinite(value) and _in_range(f, value)):
+            b = bounds(f)
+            if _two_sided(f):
+                return f"must be in {b}, got {value!r}"
+            return f"must be a finite number{' ' + b if b else ''}, got {value!r}"
+    if kind is str and not isinstance(value, str):
+        return f"must be a string, got {value!r}"
+    return None
