@@ -3,9 +3,10 @@
     .venv/bin/python benchmarks/realxen_wl1.py [--filters kalman,hinf,mcckf,last]
         [--scheduler credit2|credit] [--base 35] [--high 60] [--out docs/realxen]
 
-WL1 (Makridis et al.): 700 clients, +500 during samples 10-25 and 30-45 of 5 s, 250 s in
-all. Here the clients become a guest's CPU demand: `--base` % of one vCPU (700 clients)
-and `--high` % (1200 clients, 35 x 1200/700 = 60) during 50-125 s and 150-225 s. For each
+WL1 (viresad/workloads.py; Makridis et al.): 700 clients, +500 during samples 10-25 and
+30-45 of 5 s, 250 s in all. Here the clients become a guest's CPU demand: `--base` % of one
+vCPU (700 clients) and `--high` % (by default in proportion, 1200 clients: 35 x 1200/700 =
+60) during 50-125 s and 150-225 s. For each
 filter the guest is created afresh with the schedule on its kernel command line, viresad
 runs in Dom0 as in production (that filter, every other setting from config/host.yaml),
 and Dom0's recorder reads usage (xentop) and cap (xl sched-credit2) once a second.
@@ -25,9 +26,11 @@ REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
 from realxen import host as rx  # noqa: E402
+from viresad.workloads import WL1  # noqa: E402
 
-INTERVAL, SAMPLES = 5, 50
-HIGH = [(10, 25), (30, 45)]  # samples at the higher load
+INTERVAL = 5  # seconds per sample, the daemon's interval
+SAMPLES = round(WL1.period_s / INTERVAL)
+HIGH = [(round(lo / INTERVAL), round(hi / INTERVAL)) for lo, hi in WL1.step_windows_s]
 
 
 def schedule(base: int, high: int) -> list[tuple[int, int]]:
@@ -96,8 +99,9 @@ def step_lags(rows: list[dict], high: int) -> list[int]:
 def read_rows(path: Path) -> list[dict]:
     """One run's rows back from its CSV (numbers as numbers)."""
     with open(path, newline="") as fh:
-        return [{k: float(v) if "." in v else int(v) for k, v in r.items()}
-                for r in csv.DictReader(fh)]  # fmt: skip
+        return [
+            {k: float(v) if "." in v else int(v) for k, v in r.items()} for r in csv.DictReader(fh)
+        ]
 
 
 def main(argv=None) -> int:
@@ -105,7 +109,9 @@ def main(argv=None) -> int:
     ap.add_argument("--filters", default="kalman,hinf,mcckf,last,adaptive")
     ap.add_argument("--scheduler", default="credit2", choices=["credit2", "credit"])
     ap.add_argument("--base", type=int, default=35)
-    ap.add_argument("--high", type=int, default=60)
+    ap.add_argument(
+        "--high", type=int, help="%% during the steps (default: --base x the clients' ratio)"
+    )
     ap.add_argument(
         "--lead",
         type=float,
@@ -119,6 +125,8 @@ def main(argv=None) -> int:
         help="no Xen: rebuild the summary and plot from OUT/wl1-FILTER.csv of earlier runs",
     )
     a = ap.parse_args(argv)
+    if a.high is None:
+        a.high = round(a.base * (WL1.base_clients + WL1.step_clients) / WL1.base_clients)
     out = Path(a.out)
     start = time.monotonic()
     if a.replot:

@@ -186,38 +186,40 @@ def _run_replay(args: argparse.Namespace) -> int:
 def _run_experiment(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from viresad.lab import experiment
+    from viresad.lab import experiment, results
 
     controllers = [f.strip() for f in args.filters.split(",") if f.strip()]
     unknown = [c for c in controllers if c not in experiment.CONTROLLERS]
     if unknown or not controllers:
-        raise UsageError(f"--filters: unknown controller(s) {', '.join(unknown) or '(none)'}; "
-                         f"choose from {', '.join(experiment.CONTROLLERS)}")  # fmt: skip
+        raise UsageError(
+            f"--filters: unknown controller(s) {', '.join(unknown) or '(none)'}; "
+            f"choose from {', '.join(experiment.CONTROLLERS)}"
+        )
     if args.repeat < 1:
         raise UsageError("--repeat must be >= 1")
     runner = experiment.run_controller
     if args.backend == "cgroup":
-        from viresad.lab.testbed.run import run_testbed_controller, testbed_available
+        from viresad.lab.testbed.run import run_testbed_controller, testbed_unavailable_reason
 
         if "oracle" in controllers:
             raise UsageError("--backend cgroup: 'oracle' exists only on the simulated host")
-        reason = testbed_available()
+        reason = testbed_unavailable_reason()
         if reason:
             raise UsageError(f"--backend cgroup: {reason}")
         runner = run_testbed_controller
     params = load(args.experiment_config).controller if args.experiment_config else None
     params = params or FilterParams()
-    results = {}
+    tables = {}
     for ctl in controllers:
         runs, summaries = [], []
         for k in range(args.repeat):
             rows, summary = runner(ctl, args.workload, args.seed + k, params)
             runs.append(rows)
             summaries.append(summary)
-        results[ctl] = summaries
+        tables[ctl] = summaries
         if args.out:
-            experiment.write_outputs(Path(args.out), ctl, runs, summaries)
-    print(experiment.format_table(args.workload, results, args.backend))
+            results.write_outputs(Path(args.out), ctl, runs, summaries)
+    print(results.format_table(args.workload, tables, args.backend))
     return 0
 
 

@@ -1,5 +1,5 @@
 """The real two-tier testbed (viresad.lab.testbed): unit tests that run anywhere, and short
-real runs that skip with testbed_available()'s reason where they cannot run."""
+real runs that skip with testbed_unavailable_reason()'s reason where they cannot run."""
 
 from __future__ import annotations
 
@@ -22,8 +22,15 @@ from viresad.lab.testbed.client import (
     think_time,
     window_metrics,
 )
-from viresad.lab.testbed.run import pid_alive, run_testbed, schedule, testbed_available
+from viresad.lab.testbed.run import (
+    pid_alive,
+    rate_factor,
+    run_testbed,
+    schedule,
+    testbed_unavailable_reason,
+)
 from viresad.params import FilterParams
+from viresad.workloads import WL1, WL2
 
 IDS = {"users": 50, "items": 40, "categories": 5, "regions": 7}
 
@@ -50,13 +57,19 @@ class StubCursor:
         elif s.startswith("SELECT name FROM items"):
             self.rows = [("Item 1",)] if params[0] == 1 else []
         elif s.startswith("SELECT i.id, i.name, i.description"):
-            self.rows = [(1, "Item 1", "desc", 10, 1, None, 2, 12, "t0", "t1", 3, "user3")] \
-                if params[0] == 1 else []  # fmt: skip
+            self.rows = (
+                [(1, "Item 1", "desc", 10, 1, None, 2, 12, "t0", "t1", 3, "user3")]
+                if params[0] == 1
+                else []
+            )
         elif "FROM items i" in s:
             self.rows = [(i, f"Item {i}", 10, 11, 2, "t1") for i in range(3)]
         elif s.startswith("SELECT u.nickname"):
-            self.rows = [("user3", "Great", "User", "u@x", 5, "t", "Region 1")] \
-                if params[0] in (1, 3) else []  # fmt: skip
+            self.rows = (
+                [("user3", "Great", "User", "u@x", 5, "t", "Region 1")]
+                if params[0] in (1, 3)
+                else []
+            )
         elif "FROM comments" in s:
             self.rows = [("t", 5, "nice", 4, "user4")]
         elif "FROM bids" in s:
@@ -96,8 +109,17 @@ def call(app, path: str, query: str = "", method: str = "GET") -> tuple[str, str
         got["status"] = status
         got["headers"] = dict(headers)
 
-    body = b"".join(app({"PATH_INFO": path, "QUERY_STRING": query, "REQUEST_METHOD": method,
-                         "wsgi.input": io.BytesIO()}, start))  # fmt: skip
+    body = b"".join(
+        app(
+            {
+                "PATH_INFO": path,
+                "QUERY_STRING": query,
+                "REQUEST_METHOD": method,
+                "wsgi.input": io.BytesIO(),
+            },
+            start,
+        )
+    )
     assert int(got["headers"]["Content-Length"]) == len(body)
     return got["status"], body.decode()
 
@@ -108,19 +130,22 @@ def stub():
     return conn, app_mod.make_app(lambda: conn)
 
 
-@pytest.mark.parametrize(("path", "query", "needle"), [
-    ("/", "", "Browse"),
-    ("/Browse", "", "BrowseCategories"),
-    ("/BrowseCategories", "", "/SearchItemsInCategory?category=2"),
-    ("/SearchItemsInCategory", "category=1&page=2", "/ViewItem?itemId=1"),
-    ("/BrowseRegions", "", "/BrowseCategoriesInRegion?region=1"),
-    ("/BrowseCategoriesInRegion", "region=1", "/SearchItemsInRegion?category=2&region=1"),
-    ("/SearchItemsInRegion", "category=1&region=1", "/ViewItem?itemId=2"),
-    ("/ViewItem", "itemId=1", "/ViewUserInfo?userId=3"),
-    ("/ViewUserInfo", "userId=3", "nice"),
-    ("/ViewBidHistory", "itemId=1", "/ViewUserInfo?userId=4"),
-    ("/AboutMe", "userId=3", "Items you sell"),
-])  # fmt: skip
+@pytest.mark.parametrize(
+    ("path", "query", "needle"),
+    [
+        ("/", "", "Browse"),
+        ("/Browse", "", "BrowseCategories"),
+        ("/BrowseCategories", "", "/SearchItemsInCategory?category=2"),
+        ("/SearchItemsInCategory", "category=1&page=2", "/ViewItem?itemId=1"),
+        ("/BrowseRegions", "", "/BrowseCategoriesInRegion?region=1"),
+        ("/BrowseCategoriesInRegion", "region=1", "/SearchItemsInRegion?category=2&region=1"),
+        ("/SearchItemsInRegion", "category=1&region=1", "/ViewItem?itemId=2"),
+        ("/ViewItem", "itemId=1", "/ViewUserInfo?userId=3"),
+        ("/ViewUserInfo", "userId=3", "nice"),
+        ("/ViewBidHistory", "itemId=1", "/ViewUserInfo?userId=4"),
+        ("/AboutMe", "userId=3", "Items you sell"),
+    ],
+)
 def test_every_page_renders(stub, path, query, needle):
     _, app = stub
     status, body = call(app, path, query)
@@ -138,11 +163,17 @@ def test_pages_escape_and_pass_parameters(stub):
     assert "LIMIT %s OFFSET %s" in sql and params == (2, app_mod.PAGE_SIZE, 3 * app_mod.PAGE_SIZE)
 
 
-@pytest.mark.parametrize(("path", "query", "status"), [
-    ("/nothing", "", "404"), ("/ViewItem", "", "400"), ("/ViewItem", "itemId=x", "400"),
-    ("/ViewItem", "itemId=-1", "400"), ("/ViewItem", "itemId=99", "400"),
-    ("/SearchItemsInCategory", "category=9", "400"),
-])  # fmt: skip
+@pytest.mark.parametrize(
+    ("path", "query", "status"),
+    [
+        ("/nothing", "", "404"),
+        ("/ViewItem", "", "400"),
+        ("/ViewItem", "itemId=x", "400"),
+        ("/ViewItem", "itemId=-1", "400"),
+        ("/ViewItem", "itemId=99", "400"),
+        ("/SearchItemsInCategory", "category=9", "400"),
+    ],
+)
 def test_bad_requests(stub, path, query, status):
     _, app = stub
     assert call(app, path, query)[0].startswith(status)
@@ -175,7 +206,7 @@ def test_render_cost_burns_cpu_time():
 
 def test_think_time_is_truncated_exponential_mean_7():
     rng = random.Random(5)
-    xs = [think_time(rng) for _ in range(200_000)]
+    xs = [think_time(rng, WL1.think_s) for _ in range(200_000)]
     assert max(xs) == 70.0
     assert min(xs) >= 0
     # E[min(X, 70)] = 7 (1 - e^-10)
@@ -245,9 +276,13 @@ def test_session_parameters_stay_in_range():
 
 
 def test_window_metrics():
-    reqs = [Request(1.0, 0.2, 200, "Home"), Request(4.0, 0.4, 200, "Home"),
-            Request(5.0, 1.0, 200, "Home"), Request(6.0, 9.0, 0, "Home"),
-            Request(7.0, 0.1, 500, "Home")]  # fmt: skip
+    reqs = [
+        Request(1.0, 0.2, 200, "Home"),
+        Request(4.0, 0.4, 200, "Home"),
+        Request(5.0, 1.0, 200, "Home"),
+        Request(6.0, 9.0, 0, "Home"),
+        Request(7.0, 0.1, 500, "Home"),
+    ]
     w = window_metrics(reqs, [0.0, 5.0, 10.0, 15.0])
     assert w[0] == (pytest.approx((0.2 + 0.4 + 1.0) / 3), 3, 0)
     assert math.isnan(w[1][0]) and w[1][1:] == (0, 2)
@@ -262,6 +297,19 @@ def test_schedule_scales_the_papers_clients():
     assert schedule("wl1", 1.0)(60) == 1200
 
 
+def test_rate_factor_only_for_a_bursty_workload():
+    assert rate_factor(WL1, 1) is None
+    factor = rate_factor(WL2, 1)
+    again = rate_factor(WL2, 1)
+    xs = [factor(s) for s in range(10_000)]
+    assert xs[:50] == [again(s) for s in range(50)]  # deterministic per seed
+    assert statistics.fmean(xs) == pytest.approx(1.0, abs=0.02)  # mean one
+    assert statistics.pstdev(math.log(x) for x in xs) == pytest.approx(
+        WL2.burstiness_sigma, rel=0.03
+    )
+    assert factor(-3) == xs[0] and factor(10_000) == xs[0]  # clamped and wrapped
+
+
 def test_oracle_and_unknown_controllers_are_refused():
     with pytest.raises(ValueError, match="simulated host"):
         run_testbed("oracle", "wl1", 1, FilterParams())
@@ -273,21 +321,34 @@ def test_oracle_and_unknown_controllers_are_refused():
 
 # ------------------------------------------------------------------ real short runs
 
-ROW_KEYS = {"interval", "time_s", "clients", "web_usage_pct", "web_allocation_pct",
-            "web_mrt_s", "db_usage_pct", "db_allocation_pct", "db_mrt_s", "mrt_s",
-            "completed_requests"}  # fmt: skip
+ROW_KEYS = {
+    "interval",
+    "time_s",
+    "clients",
+    "web_usage_pct",
+    "web_allocation_pct",
+    "web_mrt_s",
+    "db_usage_pct",
+    "db_allocation_pct",
+    "db_mrt_s",
+    "mrt_s",
+    "completed_requests",
+}
 
 
 def _leftovers() -> list[Path]:
     root = Path("/sys/fs/cgroup")
-    return [p for sub in ("cpu", "cpuacct", "cpuset", "unified", "")
-            for p in (root / sub).glob("viresad-testbed-*")]  # fmt: skip
+    return [
+        p
+        for sub in ("cpu", "cpuacct", "cpuset", "unified", "")
+        for p in (root / sub).glob("viresad-testbed-*")
+    ]
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("controller", ["kalman", "static"])
 def test_real_run(controller):
-    reason = testbed_available()
+    reason = testbed_unavailable_reason()
     if reason is not None:
         pytest.skip(reason)
     before = set(_leftovers())

@@ -6,7 +6,8 @@ import json
 import pytest
 
 from viresad.cli import main
-from viresad.lab.experiment import SLO_S, run_controller
+from viresad.lab.experiment import run_controller
+from viresad.lab.results import SLO_S
 from viresad.params import FilterParams
 
 
@@ -46,8 +47,9 @@ def test_rows_follow_the_paper_definitions():
 
 def test_outputs_written(tmp_path, capsys):
     out = tmp_path / "exp"
-    assert main(["experiment", "--filters", "kalman,oracle", "--repeat", "2",
-                 "--out", str(out)]) == 0  # fmt: skip
+    assert (
+        main(["experiment", "--filters", "kalman,oracle", "--repeat", "2", "--out", str(out)]) == 0
+    )
     table = capsys.readouterr().out
     assert "kalman" in table and "±" in table
     rows = list(csv.DictReader((out / "kalman.csv").open()))

@@ -21,15 +21,13 @@ created or rebooted domain joins the running schedule):
 * `trace`: the rows of `trace_domain` (or the file's first domain) of a `read_trace` CSV;
   each row's usage holds until the next row's time, the last row for the median row
   spacing; then the trace wraps around. The trace's first row is at model time 0.
-* `wl1`, `wl2`: the paper's client schedule (paper-notes.md, "RUBiS client"):
-  `clients`, plus `step_clients` during samples 10-25 and 30-45 of 5 s (t mod 250 s in
-  [50, 125) or [150, 225)), repeating every 250 s; demand = clients * `pct_per_client`.
-  WL1's exponential think time (mean 7 s over hundreds of clients) makes the aggregate
-  smooth: the schedule plus the additive noise below. The paper only says WL2 uses "a
-  custom think time" from the RUBiS workload files; its SISO mean response times are 3-4x
-  WL1's at the same client counts, i.e. burstier load. WL2 is therefore the same schedule
-  times an independent mean-one lognormal factor per sample, exp(s Z - s^2/2) with
-  s = `WL2_SIGMA` = 0.4 (about 40 % per-second burstiness, 18 % over a 5-s interval).
+* `wl1`, `wl2` (the workloads of viresad/workloads.py, by name): the workload's client
+  schedule with this domain's counts: `clients`, plus `step_clients` during the step
+  windows (the paper's: samples 10-25 and 30-45 of 5 s, t mod 250 s in [50, 125) or
+  [150, 225)); demand = clients * `pct_per_client`. WL1 is smooth: the schedule plus the
+  additive noise below. A bursty workload (WL2, s = `burstiness_sigma` = 0.4) multiplies it
+  by an independent mean-one lognormal factor per sample, exp(s Z - s^2/2) (about 40 %
+  per-second burstiness, 18 % over a 5-s interval; why: viresad/workloads.py).
 
 Then Gaussian noise of std `noise_pct` is added per sample, and demand is clipped to
 [0, 100 * vcpus]. Randomness is counter-based: the normals of domain D for samples
@@ -73,6 +71,7 @@ from viresad.backends.base import BackendError, DomainInfo, DomainRef, Frame, Po
 from viresad.clock import Clock
 from viresad.config import DEMAND_MODELS, FakeConfig, FakeDomainConfig
 from viresad.trace import Trace, read_trace
+from viresad.workloads import WL1, WORKLOADS
 
 __all__ = [
     "BACKLOG_BOUND_S",
@@ -81,7 +80,6 @@ __all__ = [
     "FAULT_OPERATIONS",
     "RT_F",
     "RT_GAMMA",
-    "WL2_SIGMA",
     "DomainStats",
     "FakeBackend",
     "response_time_s",
@@ -92,10 +90,6 @@ DOM0_NAME = "Domain-0"
 DOM0_REF = DomainRef(DOM0_NAME, 0)
 DOM0_VCPUS = 1
 DOM0_USAGE_PCT = 2.0  # Domain-0's own constant usage (xenstored, backends), % of one pCPU
-
-WL_PERIOD_S = 250.0  # the paper's experiment length; the schedule repeats
-WL_STEP_WINDOWS_S = ((50.0, 125.0), (150.0, 225.0))  # samples 10-25 and 30-45 of 5 s
-WL2_SIGMA = 0.4  # log-std of WL2's per-sample multiplicative burstiness
 
 RT_F = 0.8  # the plant's knee, utilisation
 RT_GAMMA = 10.0  # seconds
@@ -155,16 +149,12 @@ def queue_response_time_s(
     return service_s / (1.0 - rho) + np.asarray(backlog_pct, dtype=float) / limit_pct
 
 
-def wl_clients(t_s: np.ndarray, clients: float, step_clients: float) -> np.ndarray:
-    """WL1/WL2 client count at model time t: base plus the two steps, every 250 s."""
-    phase = np.mod(np.asarray(t_s, dtype=float), WL_PERIOD_S)
-    high = np.zeros(phase.shape, dtype=bool)
-    for lo, hi in WL_STEP_WINDOWS_S:
-        high |= (phase >= lo) & (phase < hi)
-    return clients + step_clients * high
+wl_clients = WL1.clients  # the paper's schedule (WL1's = WL2's), kept importable from here
 
 
-_WL_STEP_FRACTION = sum(hi - lo for lo, hi in WL_STEP_WINDOWS_S) / WL_PERIOD_S
+def _bursty(model: str) -> bool:
+    """A workload demand model with burstiness (draws the second row of normals)."""
+    return model in WORKLOADS and WORKLOADS[model].burstiness_sigma > 0
 
 
 def _name_key(name: str) -> int:
@@ -210,7 +200,7 @@ class _DemandTable:
         self._cache = noise_cache
         self._zblock = -1
         self._z = np.zeros((n, 2, NOISE_BLOCK))
-        self._noisy = [s.noise_pct > 0 or s.demand.model == "wl2" for s in specs]
+        self._noisy = [s.noise_pct > 0 or _bursty(s.demand.model) for s in specs]
         self.noise_pct = np.array([s.noise_pct for s in specs], dtype=float)
         self.max_pct = np.array([100.0 * s.vcpus for s in specs], dtype=float)
         self.mean_pct = np.zeros(n)
@@ -235,9 +225,9 @@ class _DemandTable:
             elif model == "sine":
                 p.update(pct=col("pct"), amp=col("amplitude_pct"), period=col("period_s"))
                 mean = p["pct"]
-            elif model in ("wl1", "wl2"):
+            elif model in WORKLOADS:
                 p.update(base=col("clients"), step=col("step_clients"), ppc=col("pct_per_client"))
-                mean = (p["base"] + _WL_STEP_FRACTION * p["step"]) * p["ppc"]
+                mean = (p["base"] + WORKLOADS[model].step_fraction * p["step"]) * p["ppc"]
             else:  # trace
                 p, mean = self._trace_params(dem, load_trace)
             self.mean_pct[idx] = mean
@@ -312,11 +302,11 @@ class _DemandTable:
                 out[:, idx] = np.where(tt < p["at_s"], p["pct"], p["step_pct"])
             elif model == "sine":
                 out[:, idx] = p["pct"] + p["amp"] * np.sin(2.0 * math.pi * tt / p["period"])
-            elif model in ("wl1", "wl2"):
-                high = wl_clients(t, 0.0, 1.0)[:, None]
-                level = (p["base"] + p["step"] * high) * p["ppc"]
-                if model == "wl2":
-                    level = level * np.exp(WL2_SIGMA * z[1][:, idx] - 0.5 * WL2_SIGMA**2)
+            elif model in WORKLOADS:
+                wl = WORKLOADS[model]
+                level = wl.clients(tt, p["base"], p["step"]) * p["ppc"]
+                if wl.burstiness_sigma:
+                    level = level * wl.burst_factor(z[1][:, idx])
                 out[:, idx] = level
             else:
                 q = p["offset"] + np.mod(tt, p["duration"])

@@ -61,12 +61,18 @@ def _e(value: object) -> str:
 
 
 def _page(title: str, body: Iterable[str]) -> str:
-    return "".join([
-        "<!DOCTYPE html><html><head><meta charset=\"utf-8\"><title>viresad auction: ",
-        _e(title), "</title></head><body><h1>", _e(title), "</h1>",
-        "<p><a href=\"/\">Home</a> | <a href=\"/Browse\">Browse</a></p>",
-        *body, "</body></html>",
-    ])  # fmt: skip
+    return "".join(
+        [
+            '<!DOCTYPE html><html><head><meta charset="utf-8"><title>viresad auction: ',
+            _e(title),
+            "</title></head><body><h1>",
+            _e(title),
+            "</h1>",
+            '<p><a href="/">Home</a> | <a href="/Browse">Browse</a></p>',
+            *body,
+            "</body></html>",
+        ]
+    )
 
 
 def _table(header: Iterable[str], rows: Iterable[Iterable[object]]) -> str:
@@ -84,9 +90,16 @@ def _table(header: Iterable[str], rows: Iterable[Iterable[object]]) -> str:
 def _items_table(rows: list[tuple]) -> str:
     return _table(
         ("Item", "Price", "Bids", "Ends"),
-        ((f'<a href="/ViewItem?itemId={r[0]}">{_e(r[1])}</a>', _e(r[3] or r[2]), _e(r[4]),
-          _e(r[5])) for r in rows),
-    )  # fmt: skip
+        (
+            (
+                f'<a href="/ViewItem?itemId={r[0]}">{_e(r[1])}</a>',
+                _e(r[3] or r[2]),
+                _e(r[4]),
+                _e(r[5]),
+            )
+            for r in rows
+        ),
+    )
 
 
 ITEM_COLS = "i.id, i.name, i.initial_price, i.max_bid, i.nb_of_bids, i.end_date"
@@ -97,22 +110,27 @@ class Pages:
 
     @staticmethod
     def home(cur, q):
-        return "Welcome", ["<p>An auction site in the spirit of RUBiS.</p>",
-                           '<p><a href="/Browse">Browse</a> | <a href="/AboutMe">About me</a>'
-                           "</p>"]  # fmt: skip
+        return "Welcome", [
+            "<p>An auction site in the spirit of RUBiS.</p>",
+            '<p><a href="/Browse">Browse</a> | <a href="/AboutMe">About me</a></p>',
+        ]
 
     @staticmethod
     def browse(cur, q):
-        return "Browse", ['<ul><li><a href="/BrowseCategories">Browse all items by category'
-                          '</a></li><li><a href="/BrowseRegions">Browse items in a region'
-                          "</a></li></ul>"]  # fmt: skip
+        return "Browse", [
+            '<ul><li><a href="/BrowseCategories">Browse all items by category'
+            '</a></li><li><a href="/BrowseRegions">Browse items in a region'
+            "</a></li></ul>"
+        ]
 
     @staticmethod
     def browse_categories(cur, q):
         cur.execute("SELECT id, name FROM categories ORDER BY id")
         rows = cur.fetchall()
-        items = "".join(f'<li><a href="/SearchItemsInCategory?category={r[0]}">{_e(r[1])}</a>'
-                        "</li>" for r in rows)  # fmt: skip
+        items = "".join(
+            f'<li><a href="/SearchItemsInCategory?category={r[0]}">{_e(r[1])}</a></li>'
+            for r in rows
+        )
         return "All categories", [f"<ul>{items}</ul>"]
 
     @staticmethod
@@ -122,9 +140,11 @@ class Pages:
         row = cur.fetchone()
         if row is None:
             raise BadRequest(f"no category {category}")
-        cur.execute(f"SELECT {ITEM_COLS} FROM items i WHERE i.category = %s AND "
-                    "i.end_date >= now() ORDER BY i.end_date LIMIT %s OFFSET %s",
-                    (category, PAGE_SIZE, page * PAGE_SIZE))  # fmt: skip
+        cur.execute(
+            f"SELECT {ITEM_COLS} FROM items i WHERE i.category = %s AND "
+            "i.end_date >= now() ORDER BY i.end_date LIMIT %s OFFSET %s",
+            (category, PAGE_SIZE, page * PAGE_SIZE),
+        )
         rows = cur.fetchall()
         nxt = f'<p><a href="/SearchItemsInCategory?category={category}&page={page + 1}">Next'
         return f"Items in category {row[0]}", [_items_table(rows), nxt + " page</a></p>"]
@@ -132,8 +152,10 @@ class Pages:
     @staticmethod
     def browse_regions(cur, q):
         cur.execute("SELECT id, name FROM regions ORDER BY id")
-        items = "".join(f'<li><a href="/BrowseCategoriesInRegion?region={r[0]}">{_e(r[1])}</a>'
-                        "</li>" for r in cur.fetchall())  # fmt: skip
+        items = "".join(
+            f'<li><a href="/BrowseCategoriesInRegion?region={r[0]}">{_e(r[1])}</a></li>'
+            for r in cur.fetchall()
+        )
         return "All regions", [f"<ul>{items}</ul>"]
 
     @staticmethod
@@ -144,59 +166,93 @@ class Pages:
         if row is None:
             raise BadRequest(f"no region {region}")
         cur.execute("SELECT id, name FROM categories ORDER BY id")
-        items = "".join(f'<li><a href="/SearchItemsInRegion?category={r[0]}&region={region}">'
-                        f"{_e(r[1])}</a></li>" for r in cur.fetchall())  # fmt: skip
+        items = "".join(
+            f'<li><a href="/SearchItemsInRegion?category={r[0]}&region={region}">'
+            f"{_e(r[1])}</a></li>"
+            for r in cur.fetchall()
+        )
         return f"Categories in {row[0]}", [f"<ul>{items}</ul>"]
 
     @staticmethod
     def search_items_in_region(cur, q):
         category, region, page = _int(q, "category"), _int(q, "region"), _int(q, "page", 0)
-        cur.execute(f"SELECT {ITEM_COLS} FROM items i JOIN users u ON u.id = i.seller "
-                    "WHERE i.category = %s AND u.region = %s AND i.end_date >= now() "
-                    "ORDER BY i.end_date LIMIT %s OFFSET %s",
-                    (category, region, PAGE_SIZE, page * PAGE_SIZE))  # fmt: skip
+        cur.execute(
+            f"SELECT {ITEM_COLS} FROM items i JOIN users u ON u.id = i.seller "
+            "WHERE i.category = %s AND u.region = %s AND i.end_date >= now() "
+            "ORDER BY i.end_date LIMIT %s OFFSET %s",
+            (category, region, PAGE_SIZE, page * PAGE_SIZE),
+        )
         rows = cur.fetchall()
         return f"Items in category {category}, region {region}", [_items_table(rows)]
 
     @staticmethod
     def view_item(cur, q):
         item = _int(q, "itemId")
-        cur.execute("SELECT i.id, i.name, i.description, i.initial_price, i.quantity, "
-                    "i.buy_now, i.nb_of_bids, i.max_bid, i.start_date, i.end_date, u.id, "
-                    "u.nickname FROM items i JOIN users u ON u.id = i.seller WHERE i.id = %s",
-                    (item,))  # fmt: skip
+        cur.execute(
+            "SELECT i.id, i.name, i.description, i.initial_price, i.quantity, "
+            "i.buy_now, i.nb_of_bids, i.max_bid, i.start_date, i.end_date, u.id, "
+            "u.nickname FROM items i JOIN users u ON u.id = i.seller WHERE i.id = %s",
+            (item,),
+        )
         r = cur.fetchone()
         if r is None:
             raise BadRequest(f"no item {item}")
         return _e(r[1]), [
             f"<p>{_e(r[2])}</p>",
-            _table(("Field", "Value"), [
-                ("Current price", _e(r[7] or r[3])), ("Quantity", _e(r[4])),
-                ("Buy now", _e(r[5] if r[5] is not None else "-")),
-                ("Bids", f'<a href="/ViewBidHistory?itemId={r[0]}">{_e(r[6])}</a>'),
-                ("Started", _e(r[8])), ("Ends", _e(r[9])),
-                ("Seller", f'<a href="/ViewUserInfo?userId={r[10]}">{_e(r[11])}</a>'),
-            ]),
-        ]  # fmt: skip
+            _table(
+                ("Field", "Value"),
+                [
+                    ("Current price", _e(r[7] or r[3])),
+                    ("Quantity", _e(r[4])),
+                    ("Buy now", _e(r[5] if r[5] is not None else "-")),
+                    ("Bids", f'<a href="/ViewBidHistory?itemId={r[0]}">{_e(r[6])}</a>'),
+                    ("Started", _e(r[8])),
+                    ("Ends", _e(r[9])),
+                    ("Seller", f'<a href="/ViewUserInfo?userId={r[10]}">{_e(r[11])}</a>'),
+                ],
+            ),
+        ]
 
     @staticmethod
     def view_user_info(cur, q):
         user = _int(q, "userId")
-        cur.execute("SELECT u.nickname, u.firstname, u.lastname, u.email, u.rating, "
-                    "u.creation_date, r.name FROM users u JOIN regions r ON r.id = u.region "
-                    "WHERE u.id = %s", (user,))  # fmt: skip
+        cur.execute(
+            "SELECT u.nickname, u.firstname, u.lastname, u.email, u.rating, "
+            "u.creation_date, r.name FROM users u JOIN regions r ON r.id = u.region "
+            "WHERE u.id = %s",
+            (user,),
+        )
         r = cur.fetchone()
         if r is None:
             raise BadRequest(f"no user {user}")
-        cur.execute("SELECT c.date, c.rating, c.comment, f.id, f.nickname FROM comments c "
-                    "JOIN users f ON f.id = c.from_user_id WHERE c.to_user_id = %s "
-                    "ORDER BY c.date DESC", (user,))  # fmt: skip
-        comments = _table(("Date", "From", "Rating", "Comment"), (
-            (_e(c[0]), f'<a href="/ViewUserInfo?userId={c[3]}">{_e(c[4])}</a>', _e(c[1]),
-             _e(c[2])) for c in cur.fetchall()))  # fmt: skip
-        info = _table(("Field", "Value"), [("Name", _e(f"{r[1]} {r[2]}")), ("Email", _e(r[3])),
-                                           ("Rating", _e(r[4])), ("Member since", _e(r[5])),
-                                           ("Region", _e(r[6]))])  # fmt: skip
+        cur.execute(
+            "SELECT c.date, c.rating, c.comment, f.id, f.nickname FROM comments c "
+            "JOIN users f ON f.id = c.from_user_id WHERE c.to_user_id = %s "
+            "ORDER BY c.date DESC",
+            (user,),
+        )
+        comments = _table(
+            ("Date", "From", "Rating", "Comment"),
+            (
+                (
+                    _e(c[0]),
+                    f'<a href="/ViewUserInfo?userId={c[3]}">{_e(c[4])}</a>',
+                    _e(c[1]),
+                    _e(c[2]),
+                )
+                for c in cur.fetchall()
+            ),
+        )
+        info = _table(
+            ("Field", "Value"),
+            [
+                ("Name", _e(f"{r[1]} {r[2]}")),
+                ("Email", _e(r[3])),
+                ("Rating", _e(r[4])),
+                ("Member since", _e(r[5])),
+                ("Region", _e(r[6])),
+            ],
+        )
         return f"Information about {r[0]}", [info, "<h2>Comments</h2>", comments]
 
     @staticmethod
@@ -206,23 +262,38 @@ class Pages:
         r = cur.fetchone()
         if r is None:
             raise BadRequest(f"no item {item}")
-        cur.execute("SELECT b.bid, b.qty, b.date, u.id, u.nickname FROM bids b JOIN users u "
-                    "ON u.id = b.user_id WHERE b.item_id = %s ORDER BY b.date DESC",
-                    (item,))  # fmt: skip
-        bids = _table(("Bid", "Qty", "Date", "Bidder"), (
-            (_e(b[0]), _e(b[1]), _e(b[2]), f'<a href="/ViewUserInfo?userId={b[3]}">{_e(b[4])}'
-             "</a>") for b in cur.fetchall()))  # fmt: skip
+        cur.execute(
+            "SELECT b.bid, b.qty, b.date, u.id, u.nickname FROM bids b JOIN users u "
+            "ON u.id = b.user_id WHERE b.item_id = %s ORDER BY b.date DESC",
+            (item,),
+        )
+        bids = _table(
+            ("Bid", "Qty", "Date", "Bidder"),
+            (
+                (
+                    _e(b[0]),
+                    _e(b[1]),
+                    _e(b[2]),
+                    f'<a href="/ViewUserInfo?userId={b[3]}">{_e(b[4])}</a>',
+                )
+                for b in cur.fetchall()
+            ),
+        )
         return f"Bid history of {r[0]}", [bids]
 
     @staticmethod
     def about_me(cur, q):
         user = _int(q, "userId", 1)
         title, body = Pages.view_user_info(cur, {"userId": [str(user)]})
-        cur.execute(f"SELECT {ITEM_COLS} FROM items i WHERE i.seller = %s ORDER BY i.end_date",
-                    (user,))  # fmt: skip
+        cur.execute(
+            f"SELECT {ITEM_COLS} FROM items i WHERE i.seller = %s ORDER BY i.end_date", (user,)
+        )
         selling = _items_table(cur.fetchall())
-        cur.execute(f"SELECT DISTINCT {ITEM_COLS} FROM items i JOIN bids b ON b.item_id = i.id "
-                    "WHERE b.user_id = %s ORDER BY i.end_date", (user,))  # fmt: skip
+        cur.execute(
+            f"SELECT DISTINCT {ITEM_COLS} FROM items i JOIN bids b ON b.item_id = i.id "
+            "WHERE b.user_id = %s ORDER BY i.end_date",
+            (user,),
+        )
         bidding = _items_table(cur.fetchall())
         return title.replace("Information about", "About"), [
             *body,
@@ -258,8 +329,9 @@ def burn_cpu(until_cpu_s: float) -> int:
     return n
 
 
-def make_app(connect: Callable[[], Any],
-             render_cpu_ms: float = 0.0) -> Callable[[dict, Start], list[bytes]]:  # fmt: skip
+def make_app(
+    connect: Callable[[], Any], render_cpu_ms: float = 0.0
+) -> Callable[[dict, Start], list[bytes]]:
     """A WSGI app over `connect()` (a DB-API connection, reused until an error)."""
     render_s = max(0.0, render_cpu_ms) / 1000.0
     state: dict[str, Any] = {"conn": None, "pid": None}
@@ -277,8 +349,10 @@ def make_app(connect: Callable[[], Any],
 
     def reply(start: Start, status: str, text: str) -> list[bytes]:
         body = text.encode("utf-8")
-        start(status, [("Content-Type", "text/html; charset=utf-8"),
-                       ("Content-Length", str(len(body)))])  # fmt: skip
+        start(
+            status,
+            [("Content-Type", "text/html; charset=utf-8"), ("Content-Length", str(len(body)))],
+        )
         return [body]
 
     def app(environ: dict, start: Start) -> list[bytes]:
@@ -299,8 +373,11 @@ def make_app(connect: Callable[[], Any],
             return reply(start, "400 Bad Request", _page("Bad request", [f"<p>{_e(err)}</p>"]))
         except Exception as err:  # database down, connection lost: reconnect next time
             drop()
-            return reply(start, "500 Internal Server Error",
-                         _page("Error", [f"<p>{_e(type(err).__name__)}</p>"]))  # fmt: skip
+            return reply(
+                start,
+                "500 Internal Server Error",
+                _page("Error", [f"<p>{_e(type(err).__name__)}</p>"]),
+            )
         page = _page(title, body)
         if render_s:
             burn_cpu(cpu0 + render_s)

@@ -8,10 +8,10 @@ the server's listen queue: that is where a capped web tier makes clients wait. O
 loop in one process drives all clients (no thread or process per client: the load
 generator stays small on the machine's second CPU, and every request is timed exactly).
 
-Think time: TPC-W's (as RUBiS's client), exponential with mean 7 s, truncated at 70 s
-(`min(Exp(7 s), 70 s)`); each client starts with one think so that clients added at once do
-not fire in step. The table's per-state "transition waiting time" column is not used
-(RUBiS uses it only when TPC-W think time is off).
+Think time: TPC-W's (as RUBiS's client), exponential with the workload's mean (7 s,
+viresad.workloads), truncated at 70 s (`min(Exp(7 s), 70 s)`); each client starts with one
+think so that clients added at once do not fire in step. The table's per-state "transition
+waiting time" column is not used (RUBiS uses it only when TPC-W think time is off).
 
 Transition table (`browse_only_transitions.txt`, from the RUBiS distribution, Copyright
 2002 Rice University, E. Cecchet and J. Marguerite, BSD-style licence; see the README's
@@ -36,8 +36,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from importlib import resources
 
-THINK_MEAN_S = 7.0
-THINK_MAX_S = 70.0
+THINK_MAX_S = 70.0  # TPC-W's truncation
 BACK = "Back"
 
 # The browsing mix's pages and the app's URL for each (None = no parameters)
@@ -56,8 +55,7 @@ PAGES = {
 }
 
 
-def think_time(rng: random.Random, mean_s: float = THINK_MEAN_S,
-               max_s: float = THINK_MAX_S) -> float:  # fmt: skip
+def think_time(rng: random.Random, mean_s: float, max_s: float = THINK_MAX_S) -> float:
     """TPC-W think time: exponential with mean `mean_s`, truncated at `max_s`."""
     return min(rng.expovariate(1.0 / mean_s), max_s)
 
@@ -96,8 +94,10 @@ class TransitionTable:
                 if len(cells) > n_cols + 1 and cells[n_cols + 1].strip():
                     wait[label] = float(cells[n_cols + 1])
         if len(states) != n_cols or back is None or end is None:
-            raise ValueError(f"transition table: {len(states)} states for {n_cols} columns, "
-                             "or no Back/End of Session row")  # fmt: skip
+            raise ValueError(
+                f"transition table: {len(states)} states for {n_cols} columns, "
+                "or no Back/End of Session row"
+            )
         choices = {}
         for j, frm in enumerate(states):
             targets: list[str | None] = []
@@ -232,8 +232,9 @@ async def http_get(host: str, port: int, path: str, timeout_s: float) -> int:
     async def go() -> int:
         reader, writer = await asyncio.open_connection(host, port)
         try:
-            writer.write(f"GET {path} HTTP/1.1\r\nHost: {host}\r\nConnection: close\r\n\r\n"
-                         .encode("ascii"))  # fmt: skip
+            writer.write(
+                f"GET {path} HTTP/1.1\r\nHost: {host}\r\nConnection: close\r\n\r\n".encode("ascii")
+            )
             await writer.drain()
             data = await reader.read()
         finally:
@@ -250,19 +251,29 @@ async def http_get(host: str, port: int, path: str, timeout_s: float) -> int:
 
 
 class ClientEmulator:
-    """`target(t)` closed-loop clients (t = seconds since start), adjusted every second.
+    """`target(t)` closed-loop clients (t = seconds since start), adjusted every second,
+    each thinking `think_mean_s` on average.
 
     A client whose index is no longer below the target stops after its current think or
     request. `rate_factor(second)` (WL2's burstiness; 1 by default) divides the think times
     drawn in that second.
     """
 
-    def __init__(self, host: str, port: int, target: Callable[[float], int],
-                 ids: dict[str, int], seed: int = 1, table: TransitionTable | None = None,
-                 think_mean_s: float = THINK_MEAN_S, think_max_s: float = THINK_MAX_S,
-                 timeout_s: float = 60.0,
-                 rate_factor: Callable[[int], float] | None = None,
-                 now: Callable[[], float] = time.monotonic) -> None:  # fmt: skip
+    def __init__(
+        self,
+        host: str,
+        port: int,
+        target: Callable[[float], int],
+        ids: dict[str, int],
+        *,
+        think_mean_s: float,
+        seed: int = 1,
+        table: TransitionTable | None = None,
+        think_max_s: float = THINK_MAX_S,
+        timeout_s: float = 60.0,
+        rate_factor: Callable[[int], float] | None = None,
+        now: Callable[[], float] = time.monotonic,
+    ) -> None:
         self.host, self.port, self.target, self.ids = host, port, target, ids
         self.table = table or TransitionTable.packaged()
         self.seed = seed
@@ -303,8 +314,9 @@ class ClientEmulator:
                 self._tasks[i] = asyncio.ensure_future(self._client(i))
         self.active.append((self.now(), want))
 
-    async def run(self, stop: Callable[[], bool], t0: float | None = None,
-                  max_s: float = math.inf) -> None:  # fmt: skip
+    async def run(
+        self, stop: Callable[[], bool], t0: float | None = None, max_s: float = math.inf
+    ) -> None:
         """Drive the clients until `stop()` or `max_s` seconds; then cancel them all."""
         self.t0 = self.now() if t0 is None else t0
         try:

@@ -76,17 +76,35 @@ class Sizes:
 
 
 CATEGORY_NAMES = (
-    "Antiques", "Art", "Books", "Business", "Clothing", "Coins", "Collectibles",
-    "Computers", "Consumer Electronics", "Dolls", "Home and Garden", "Jewelry",
-    "Movies", "Music", "Photo", "Pottery", "Sports", "Stamps", "Tickets", "Toys",
-)  # fmt: skip
+    "Antiques",
+    "Art",
+    "Books",
+    "Business",
+    "Clothing",
+    "Coins",
+    "Collectibles",
+    "Computers",
+    "Consumer Electronics",
+    "Dolls",
+    "Home and Garden",
+    "Jewelry",
+    "Movies",
+    "Music",
+    "Photo",
+    "Pottery",
+    "Sports",
+    "Stamps",
+    "Tickets",
+    "Toys",
+)
 
 
 class PostgresCluster:
     """A private cluster: `init()`, `start(preexec)`, `connect()`, `stop()`, `cleanup()`."""
 
-    def __init__(self, bin_dir: Path | None = None, port: int | None = None,
-                 base_dir: str | None = None) -> None:  # fmt: skip
+    def __init__(
+        self, bin_dir: Path | None = None, port: int | None = None, base_dir: str | None = None
+    ) -> None:
         found = bin_dir or find_pg_bin()
         if found is None:
             raise RuntimeError("no PostgreSQL server binaries (initdb, postgres) found")
@@ -118,40 +136,77 @@ class PostgresCluster:
         return setup
 
     def init(self) -> None:
-        cmd = [str(self.bin_dir / "initdb"), "-D", str(self.data), "-U", PG_USER,
-               "--auth=trust", "-E", "UTF8", "--locale=C", "--no-sync"]  # fmt: skip
-        res = subprocess.run(cmd, preexec_fn=self._as_postgres(), capture_output=True,
-                             cwd=self.base, check=False)  # fmt: skip
+        cmd = [
+            str(self.bin_dir / "initdb"),
+            "-D",
+            str(self.data),
+            "-U",
+            PG_USER,
+            "--auth=trust",
+            "-E",
+            "UTF8",
+            "--locale=C",
+            "--no-sync",
+        ]
+        res = subprocess.run(
+            cmd, preexec_fn=self._as_postgres(), capture_output=True, cwd=self.base, check=False
+        )
         if res.returncode != 0:
             raise RuntimeError(f"initdb failed: {res.stderr.decode(errors='replace')[-2000:]}")
 
     def start(self, preexec: Callable[[], None] | None = None, timeout_s: float = 30.0) -> int:
         """Start the server in the foreground (its own session); `preexec` runs in the child
         as root before it becomes postgres (the testbed moves it into the db cgroup)."""
-        cmd = [str(self.bin_dir / "postgres"), "-D", str(self.data), "-p", str(self.port),
-               "-k", str(self.base), "-c", "listen_addresses=127.0.0.1",
-               "-c", "fsync=off", "-c", "synchronous_commit=off",
-               "-c", "full_page_writes=off", "-c", "max_connections=40",
-               "-c", "shared_buffers=64MB", "-c", "logging_collector=off"]  # fmt: skip
+        cmd = [
+            str(self.bin_dir / "postgres"),
+            "-D",
+            str(self.data),
+            "-p",
+            str(self.port),
+            "-k",
+            str(self.base),
+            "-c",
+            "listen_addresses=127.0.0.1",
+            "-c",
+            "fsync=off",
+            "-c",
+            "synchronous_commit=off",
+            "-c",
+            "full_page_writes=off",
+            "-c",
+            "max_connections=40",
+            "-c",
+            "shared_buffers=64MB",
+            "-c",
+            "logging_collector=off",
+        ]
         log = open(self.log_path, "ab")  # noqa: SIM115 - handed to the child
         try:
-            self.proc = subprocess.Popen(cmd, preexec_fn=self._as_postgres(preexec),
-                                         stdin=subprocess.DEVNULL, stdout=log, stderr=log,
-                                         cwd=self.base, start_new_session=True)  # fmt: skip
+            self.proc = subprocess.Popen(
+                cmd,
+                preexec_fn=self._as_postgres(preexec),
+                stdin=subprocess.DEVNULL,
+                stdout=log,
+                stderr=log,
+                cwd=self.base,
+                start_new_session=True,
+            )
         finally:
             log.close()
         deadline = time.monotonic() + timeout_s
         while True:
             if self.proc.poll() is not None:
-                raise RuntimeError(f"postgres exited at start (code {self.proc.returncode}): "
-                                   f"{self.log_tail()}")  # fmt: skip
+                raise RuntimeError(
+                    f"postgres exited at start (code {self.proc.returncode}): {self.log_tail()}"
+                )
             try:
                 with self.connect(connect_timeout=2):
                     return self.proc.pid
             except Exception:
                 if time.monotonic() > deadline:
-                    raise RuntimeError(f"postgres not ready after {timeout_s} s: "
-                                       f"{self.log_tail()}") from None  # fmt: skip
+                    raise RuntimeError(
+                        f"postgres not ready after {timeout_s} s: {self.log_tail()}"
+                    ) from None
                 time.sleep(0.2)
 
     def log_tail(self, n: int = 2000) -> str:

@@ -1,7 +1,8 @@
 """The paper's experiment on a real two-tier application under real CPU caps.
 
 `run_testbed_controller(controller, workload, seed, params)` is the testbed's twin of
-`viresad.lab.experiment.run_controller`: same per-interval rows, same Summary. One run:
+`viresad.lab.experiment.run_controller`: same per-interval rows, same Summary
+(viresad.lab.results). One run:
 
 1. cgroups `viresad-testbed-PID/web` and `.../db` under the cpu and cpuacct controllers
    (`managed_groups`; v2 works too), plus, where the v1 cpuset controller exists, one
@@ -14,22 +15,23 @@
 4. Both caps set to a_max, then the ControlLoop (the daemon's loop, in a thread of this
    process, CgroupBackend, real clock, 1-s samples, 5-s intervals) and the client
    emulator (asyncio, this process's main thread) start together; this process runs on
-   CPU 1. The run lasts `duration_s` (50 intervals for 250 s).
+   CPU 1. The run lasts `duration_s` (by default the workload's period: 50 intervals
+   for 250 s).
 5. Whatever happens (an error, Ctrl-C, SIGTERM): clients cancelled, loop stopped, gunicorn
    and PostgreSQL stopped (then killed), every process of the groups gone, the groups and
    the cluster's directory removed, this process's CPU affinity and signal handlers
    restored.
 
-Client schedule: the paper's (700 clients, +500 during samples 10-25 and 30-45), times
-`scale` (see DEFAULT_SCALE and README.md here), think time TPC-W's (mean 7 s, truncated
-at 70 s). WL2 adds the simulated host's burstiness to the request rate: think times drawn
-in a second are divided by a mean-one lognormal factor of that second (s = 0.4).
+Client schedule: the workload's (viresad.workloads; the paper's 700 clients, +500 during
+samples 10-25 and 30-45), times `scale` (see DEFAULT_SCALE and README.md here), think time
+TPC-W's (the workload's mean, 7 s, truncated at 70 s). A bursty workload (WL2) adds the
+simulated host's burstiness to the request rate: think times drawn in a second are divided
+by the workload's mean-one lognormal factor of that second (`rate_factor`).
 
 Metrics exactly as the simulated experiment: per 5-s control interval, the mean response
 time of the requests completed in it (status 200; nan if none completed: such a window
-fails the SLO), SLO obedience = fraction of windows with mRT < 0.5 s, average mRT = mean
-of the window means, CR = completed requests; per tier the interval's mean usage and the
-cap in force during it (the one written after the previous interval; a_max first).
+fails the SLO), CR = completed requests; per tier the interval's mean usage and the cap in
+force during it (viresad.lab.results); per-tier RT is not measured on the testbed (nan).
 """
 
 from __future__ import annotations
@@ -47,7 +49,7 @@ import sys
 import threading
 import time
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -59,19 +61,19 @@ from viresad.backends.cgroup import (
     managed_groups,
     move_pid,
 )
-from viresad.backends.fake import wl_clients
 from viresad.clock import RealClock
 from viresad.config import CgroupConfig, Config
-from viresad.lab.experiment import INTERVAL_S, TIERS, Summary, summarize
+from viresad.lab.experiment import controller_params
+from viresad.lab.results import INTERVAL_S, TIERS, Summary, summarize, tier_columns
 from viresad.loop import ControlLoop
 from viresad.metrics import Metrics, Snapshot
 from viresad.params import FILTERS, FilterParams
+from viresad.workloads import WORKLOADS, Workload
 
 from .client import ClientEmulator, Request, window_metrics
 from .db import PostgresCluster, Sizes, find_pg_bin, free_port, generate
 
 CONTROLLERS = (*FILTERS, "static")
-WORKLOADS = ("wl1", "wl2")
 CGROUP_ROOT = "/sys/fs/cgroup"
 # Paper clients x DEFAULT_SCALE = emulated clients (see viresad/lab/testbed/README.md, "Scaling").
 DEFAULT_SCALE = 0.5
@@ -80,7 +82,6 @@ DEFAULT_SCALE = 0.5
 RENDER_CPU_MS = 7.0
 WORKERS = 8  # gunicorn sync workers: enough to overlap web CPU with database waits
 TIER_CPU, CLIENT_CPU = 0, 1
-WL2_SIGMA = 0.4
 REQUEST_TIMEOUT_S = 60.0
 
 
@@ -103,7 +104,7 @@ class TestbedResult:
 # ------------------------------------------------------------------------ availability
 
 
-def testbed_available(root: str = CGROUP_ROOT) -> str | None:
+def testbed_unavailable_reason(root: str = CGROUP_ROOT) -> str | None:
     """None when the testbed can run here, else why not."""
     if not sys.platform.startswith("linux"):
         return "the testbed needs Linux cgroups"
@@ -299,23 +300,43 @@ def _http_ok(port: int, path: str = "/", timeout_s: float = 5.0) -> bool:
         return False
 
 
-def _start_web(cg: CgroupConfig, cpuset: _Cpuset, pin: set[int] | None, dsn: str,
-               workers: int, log_path: Path,
-               render_cpu_ms: float) -> tuple[subprocess.Popen[bytes], int]:  # fmt: skip
+def _start_web(
+    cg: CgroupConfig,
+    cpuset: _Cpuset,
+    pin: set[int] | None,
+    dsn: str,
+    workers: int,
+    log_path: Path,
+    render_cpu_ms: float,
+) -> tuple[subprocess.Popen[bytes], int]:
     port = free_port()
-    cmd = [sys.executable, "-m", "gunicorn", "--workers", str(workers), "--worker-class",
-           "sync", "--bind", f"127.0.0.1:{port}", "--backlog", "2048", "--timeout", "300",
-           "--graceful-timeout", "5", "--worker-tmp-dir", "/dev/shm", "--log-level",
-           "warning", "viresad.lab.testbed.app:application"]  # fmt: skip
+    flags = {
+        "--workers": str(workers),
+        "--worker-class": "sync",
+        "--bind": f"127.0.0.1:{port}",
+        "--backlog": "2048",
+        "--timeout": "300",
+        "--graceful-timeout": "5",
+        "--worker-tmp-dir": "/dev/shm",
+        "--log-level": "warning",
+    }
+    app = "viresad.lab.testbed.app:application"
+    cmd = [sys.executable, "-m", "gunicorn", *[x for kv in flags.items() for x in kv], app]
     env = {
         **os.environ,
         "VIRESAD_TESTBED_DSN": dsn,
         "VIRESAD_TESTBED_RENDER_CPU_MS": str(render_cpu_ms),
     }
     with open(log_path, "ab") as log:
-        proc = subprocess.Popen(cmd, env=env, stdin=subprocess.DEVNULL, stdout=log, stderr=log,
-                                preexec_fn=_placer(cg, "web", cpuset, pin),
-                                start_new_session=True)  # fmt: skip
+        proc = subprocess.Popen(
+            cmd,
+            env=env,
+            stdin=subprocess.DEVNULL,
+            stdout=log,
+            stderr=log,
+            preexec_fn=_placer(cg, "web", cpuset, pin),
+            start_new_session=True,
+        )
     deadline = time.monotonic() + 30
     while not _http_ok(port):
         if proc.poll() is not None or time.monotonic() > deadline:
@@ -330,48 +351,59 @@ def _start_web(cg: CgroupConfig, cpuset: _Cpuset, pin: set[int] | None, dsn: str
 
 
 def schedule(workload: str, scale: float) -> Callable[[float], int]:
-    """Client count at t seconds since the start (the paper's, times `scale`)."""
-    base, step = 700 * scale, 500 * scale
+    """Client count at t seconds since the start (the workload's, times `scale`)."""
+    wl = WORKLOADS[workload]
+    base, step = wl.base_clients * scale, wl.step_clients * scale
 
     def target(t: float) -> int:
-        return round(float(wl_clients(np.array([t + 0.5]), base, step)[0]))
+        return round(float(wl.clients(np.array([t + 0.5]), base, step)[0]))
 
     return target
 
 
-def wl2_factor(seed: int, sigma: float = WL2_SIGMA) -> Callable[[int], float]:
+def rate_factor(wl: Workload, seed: int) -> Callable[[int], float] | None:
+    """The workload's burstiness factor of each second (None without burstiness)."""
+    if not wl.burstiness_sigma:
+        return None
     rng = np.random.default_rng(seed + 7_777)
-    z = rng.standard_normal(10_000)
-    factors = np.exp(sigma * z - sigma**2 / 2)
+    factors = wl.burst_factor(rng.standard_normal(10_000))
     return lambda second: float(factors[max(0, second) % len(factors)])
 
 
-def run_testbed(controller: str, workload: str, seed: int, params: FilterParams,
-                duration_s: float = 250.0, scale: float = DEFAULT_SCALE,
-                workers: int = WORKERS, sizes: Sizes | None = None,
-                render_cpu_ms: float = RENDER_CPU_MS, cpu_shares: int | None = None,
-                log: Callable[[str], None] | None = None) -> TestbedResult:  # fmt: skip
+def run_testbed(
+    controller: str,
+    workload: str,
+    seed: int,
+    params: FilterParams,
+    duration_s: float | None = None,
+    scale: float = DEFAULT_SCALE,
+    workers: int = WORKERS,
+    sizes: Sizes | None = None,
+    render_cpu_ms: float = RENDER_CPU_MS,
+    cpu_shares: int | None = None,
+    log: Callable[[str], None] | None = None,
+) -> TestbedResult:
     """One run on the real testbed; see the module docstring."""
     if controller == "oracle":
-        raise ValueError("controller 'oracle' needs the coming interval's true demand: it "
-                         "exists only on the simulated host (--backend fake)")  # fmt: skip
+        raise ValueError(
+            "controller 'oracle' needs the coming interval's true demand: it "
+            "exists only on the simulated host (--backend fake)"
+        )
     if controller not in CONTROLLERS:
-        raise ValueError(f"unknown controller {controller!r}; choose from "
-                         f"{', '.join(CONTROLLERS)}")  # fmt: skip
+        raise ValueError(f"unknown controller {controller!r}; choose from {', '.join(CONTROLLERS)}")
     if workload not in WORKLOADS:
         raise ValueError(f"unknown workload {workload!r}; choose from {', '.join(WORKLOADS)}")
+    wl = WORKLOADS[workload]
+    duration_s = wl.period_s if duration_s is None else duration_s
     if not (duration_s >= INTERVAL_S and scale > 0):
         raise ValueError("duration_s must be >= one interval (5 s) and scale > 0")
-    reason = testbed_available()
+    reason = testbed_unavailable_reason()
     if reason is not None:
         raise RuntimeError(f"testbed not available: {reason}")
     say = log or (lambda _m: None)
-    filt = controller if controller in FILTERS else "last"
-    p = replace(params, filter=filt)
-    if controller == "static":
-        p = replace(p, a_min=p.a_max)  # every allocation is a_max: no control
+    p = controller_params(controller, params)
     tag = f"viresad-testbed-{os.getpid()}-{int(time.time() * 1000) % 100000}"
-    cg = CgroupConfig(root=CGROUP_ROOT, domains=tuple((n, f"{tag}/{n}") for n, *_ in TIERS))
+    cg = CgroupConfig(root=CGROUP_ROOT, domains=tuple((n, f"{tag}/{n}") for n in TIERS))
     two_cpus = (os.cpu_count() or 1) >= 2
     old_affinity = os.sched_getaffinity(0)
     result = TestbedResult([], scale=scale)
@@ -399,21 +431,28 @@ def run_testbed(controller: str, workload: str, seed: int, params: FilterParams,
             say(f"postgres pid {db_pid} port {cluster.port}; generating data")
             with cluster.connect() as conn:
                 ids = generate(conn, sizes or Sizes(), seed)
-            web, port = _start_web(cg, cpuset, pin, cluster.dsn, workers,
-                                   cluster.base / "gunicorn.log", render_cpu_ms)  # fmt: skip
+            web, port = _start_web(
+                cg, cpuset, pin, cluster.dsn, workers, cluster.base / "gunicorn.log", render_cpu_ms
+            )
             procs.append(web)
             say(f"gunicorn pid {web.pid} port {port}, {workers} workers")
-            for path in ("/BrowseCategories", "/SearchItemsInCategory?category=1",
-                         "/ViewItem?itemId=1", "/ViewUserInfo?userId=1",
-                         "/ViewBidHistory?itemId=1", "/BrowseRegions"):  # fmt: skip
+            for path in (
+                "/BrowseCategories",
+                "/SearchItemsInCategory?category=1",
+                "/ViewItem?itemId=1",
+                "/ViewUserInfo?userId=1",
+                "/ViewBidHistory?itemId=1",
+                "/BrowseRegions",
+            ):
                 for _ in range(workers):
                     _http_ok(port, path)
             result.pids |= _group_pids(cg)
             if two_cpus:
                 os.sched_setaffinity(0, {CLIENT_CPU})
 
-            config = Config(backend="cgroup", cgroup=cg, controller=p, sample_period=1.0,
-                            interval=INTERVAL_S)  # fmt: skip
+            config = Config(
+                backend="cgroup", cgroup=cg, controller=p, sample_period=1.0, interval=INTERVAL_S
+            )
             backend = CgroupBackend(cg, sample_period_s=1.0)
             backend.start()
             for d in backend.poll().domains:
@@ -430,17 +469,22 @@ def run_testbed(controller: str, workload: str, seed: int, params: FilterParams,
                     done.set()
 
             client = ClientEmulator(
-                "127.0.0.1", port, schedule(workload, scale), ids, seed=seed,
+                "127.0.0.1",
+                port,
+                schedule(workload, scale),
+                ids,
+                seed=seed,
                 timeout_s=REQUEST_TIMEOUT_S,
-                rate_factor=wl2_factor(seed) if workload == "wl2" else None,
-            )  # fmt: skip
+                think_mean_s=wl.think_s,
+                rate_factor=rate_factor(wl, seed),
+            )
             t0 = time.monotonic()
-            loop_thread = threading.Thread(target=loop_main, name="viresad-testbed-loop",
-                                           daemon=True)  # fmt: skip
+            loop_thread = threading.Thread(
+                target=loop_main, name="viresad-testbed-loop", daemon=True
+            )
             loop_thread.start()
             say(f"running {controller} {workload} for {n_intervals} intervals")
-            asyncio.run(client.run(stop=done.is_set, t0=t0,
-                                   max_s=n_intervals * INTERVAL_S + 10))  # fmt: skip
+            asyncio.run(client.run(stop=done.is_set, t0=t0, max_s=n_intervals * INTERVAL_S + 10))
             result.pids |= _group_pids(cg)
             backend.close()
             result.requests = client.requests
@@ -467,29 +511,21 @@ def run_testbed(controller: str, workload: str, seed: int, params: FilterParams,
     return result
 
 
-def _rows(snaps: list[Snapshot], client: ClientEmulator, t0: float,
-          a_max: float) -> list[dict[str, float]]:  # fmt: skip
-    names = [n for n, *_ in TIERS]
+def _rows(
+    snaps: list[Snapshot], client: ClientEmulator, t0: float, a_max: float
+) -> list[dict[str, float]]:
     edges = [t0, *[s.time_s for s in snaps]]
     windows = window_metrics(client.requests, edges)
-    in_force = {n: a_max for n in names}
     rows = []
-    for k, snap in enumerate(snaps):
+    for k, (snap, tiers) in enumerate(zip(snaps, tier_columns(snaps, a_max), strict=True)):
         lo, hi = edges[k], edges[k + 1]
         active = [c for t, c in client.active if lo <= t < hi]
-        by = {d.name: d for d in snap.domains}
         row: dict[str, float] = {
             "interval": snap.interval,
             "time_s": snap.time_s - t0,
             "clients": float(np.mean(active)) if active else math.nan,
         }
-        for n in names:
-            d = by.get(n)
-            row[f"{n}_usage_pct"] = d.usage_pct if d else math.nan
-            row[f"{n}_allocation_pct"] = in_force[n]
-            row[f"{n}_mrt_s"] = math.nan  # per-tier RT is not measured on the testbed
-            if d:
-                in_force[n] = d.cap_pct
+        row.update(tiers)
         mrt, completed, _failed = windows[k]
         row["mrt_s"] = mrt
         row["completed_requests"] = float(completed)
@@ -497,9 +533,14 @@ def _rows(snaps: list[Snapshot], client: ClientEmulator, t0: float,
     return rows
 
 
-def run_testbed_controller(controller: str, workload: str, seed: int, params: FilterParams,
-                           duration_s: float = 250.0, scale: float = DEFAULT_SCALE,
-                           ) -> tuple[list[dict[str, float]], Summary]:  # fmt: skip
+def run_testbed_controller(
+    controller: str,
+    workload: str,
+    seed: int,
+    params: FilterParams,
+    duration_s: float | None = None,
+    scale: float = DEFAULT_SCALE,
+) -> tuple[list[dict[str, float]], Summary]:
     """`experiment.run_controller`'s twin on the real testbed: (rows, Summary)."""
     res = run_testbed(controller, workload, seed, params, duration_s=duration_s, scale=scale)
     assert res.summary is not None
