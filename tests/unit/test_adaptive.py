@@ -89,10 +89,9 @@ def exceedance(params: FilterParams, demand: np.ndarray) -> tuple[float, float]:
 def test_headroom_follows_the_target_exceedance():
     rng = np.random.default_rng(11)
     demand = 50 * rng.lognormal(0, 0.15, size=3000)
-    loose, c_loose = exceedance(FilterParams(filter="adaptive", target_exceedance=0.2,
-                                             c_min=0.3, c_max=1.0), demand)  # fmt: skip
-    tight, c_tight = exceedance(FilterParams(filter="adaptive", target_exceedance=0.02,
-                                             c_min=0.3, c_max=1.0), demand)  # fmt: skip
+    wide = replace(ADAPTIVE, c_min=0.3, c_max=1.0)
+    loose, c_loose = exceedance(replace(wide, target_exceedance=0.2), demand)
+    tight, c_tight = exceedance(replace(wide, target_exceedance=0.02), demand)
     paper, _ = exceedance(FilterParams(filter="kalman"), demand)
     assert c_tight < c_loose
     assert tight < paper < loose
@@ -158,8 +157,8 @@ def intervals_to_cover(filter_name: str) -> tuple[int, list]:
     backend = CensoringBackend(clock)
     ref = backend.add("web", 3, 30.0)
     backend.demand[ref] = 30.0
-    loop = ControlLoop(Config(controller=FilterParams(filter=filter_name)), backend, clock,
-                       Metrics(process=False))  # fmt: skip
+    config = Config(controller=FilterParams(filter=filter_name))
+    loop = ControlLoop(config, backend, clock, Metrics(process=False))
     loop.start()
     interval(loop, clock, 30)
     backend.demand[ref] = 90.0

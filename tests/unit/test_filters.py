@@ -1,10 +1,15 @@
-"""Hand-computed steps of each filter (defaults: P0=10, W0=4, V=1, theta=0.7, sigma=100)."""
+"""Hand-computed steps of each filter (defaults: P0=10, W0=4, V=1, theta=0.7, sigma=100), and
+the registry of filters."""
 
+import inspect
 import math
+import subprocess
+import sys
 
 import numpy as np
 import pytest
 
+from viresad import filters
 from viresad.filters.bank import MimoGroup, SisoBank
 from viresad.params import FilterParams
 
@@ -151,3 +156,47 @@ def test_mimo_hinf_and_mcckf_gains():
     r = g.step(np.array([30.0, 60.0]))
     big_l = math.exp(-((70**2 + 40**2) / 1) / (2 * 100**2))  # e' V^-1 e over both domains
     assert np.allclose(r.gain, [big_l * 14 / (1 + big_l * 14)] * 2)
+
+
+GAIN_ARGS = ["p_prior", "p_post_old", "innovation", "v", "theta", "sigma"]
+
+
+@pytest.mark.parametrize("name", filters.PAPER_FILTERS)
+def test_each_registered_name_loads_a_module_with_the_filter_interface(name):
+    module = filters.get(name)
+    assert module.__name__ == f"viresad.filters.{name}"
+    assert filters.get(name) is module
+    for function in ("siso_gain", "mimo_gain"):
+        assert list(inspect.signature(getattr(module, function)).parameters) == GAIN_ARGS
+    # Vectorised over domains: one (K, P) per domain, each that domain's own.
+    args = {
+        "p_prior": np.array([14.0, 3.0]),
+        "p_post_old": np.array([10.0, 1.0]),
+        "innovation": np.array([-70.0, 5.0]),
+        "v": np.array([1.0, 2.0]),
+        "theta": np.array([0.7, 0.1]),
+        "sigma": np.array([100.0, 10.0]),
+    }
+    k, p = module.siso_gain(**args)
+    k1, p1 = module.siso_gain(**{a: x[1:] for a, x in args.items()})
+    assert k.shape == p.shape == (2,)
+    assert np.allclose([k[1], p[1]], [k1[0], p1[0]])
+
+
+def test_an_unknown_filter_name_is_refused():
+    with pytest.raises(KeyError, match="unknown filter 'adaptive'"):
+        filters.get("adaptive")
+    with pytest.raises(KeyError):
+        MimoGroup(FilterParams(filter="adaptive"), 2)
+
+
+def test_the_configuration_layer_imports_no_filter_numerics():
+    """params reads the filter names from the registry, which loads no filter on import."""
+    code = (
+        "import sys, viresad.params; "
+        "print(sorted(m for m in sys.modules if m.startswith('viresad.filters.')))"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=60
+    )
+    assert out.stdout.strip() == "[]"

@@ -1,11 +1,13 @@
 """Hypothesis properties of the filter bank (see issue: controllers)."""
 
+from dataclasses import replace
+
 import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from viresad.filters._paper import KIND_CODES, mimo_update, siso_update
-from viresad.filters.bank import MimoGroup, SisoBank
+from viresad import filters
+from viresad.filters.bank import MimoGroup, SisoBank, siso_update
 from viresad.filters.reference import ScalarFilter
 from viresad.params import FILTERS, PAPER_FILTERS, FilterParams
 
@@ -34,20 +36,20 @@ def params(draw, filters=FILTERS):
     )
     if p.filter == "adaptive":
         c_min = draw(st.floats(min_value=0.05, max_value=1.0))
-        p = FilterParams(**{
-            **vars(p),
-            "predictor": draw(st.sampled_from(PAPER_FILTERS)),
-            "estimate_v": draw(st.booleans()),
-            "v_window": draw(st.integers(min_value=3, max_value=30)),
-            "target_exceedance": draw(st.floats(min_value=0.001, max_value=0.5)),
-            "error_window": draw(st.integers(min_value=5, max_value=60)),
-            "c_min": c_min,
-            "c_max": draw(st.floats(min_value=c_min, max_value=1.0)),
-            "saturation_margin": draw(st.floats(min_value=0.0, max_value=0.4)),
-            "throttle_threshold": draw(st.floats(min_value=0.01, max_value=1.0)),
-            "saturation_growth": draw(st.floats(min_value=1.0, max_value=3.0)),
-            "max_drop": draw(st.floats(min_value=0.01, max_value=1.0)),
-        })  # fmt: skip
+        p = replace(
+            p,
+            predictor=draw(st.sampled_from(PAPER_FILTERS)),
+            estimate_v=draw(st.booleans()),
+            v_window=draw(st.integers(min_value=3, max_value=30)),
+            target_exceedance=draw(st.floats(min_value=0.001, max_value=0.5)),
+            error_window=draw(st.integers(min_value=5, max_value=60)),
+            c_min=c_min,
+            c_max=draw(st.floats(min_value=c_min, max_value=1.0)),
+            saturation_margin=draw(st.floats(min_value=0.0, max_value=0.4)),
+            throttle_threshold=draw(st.floats(min_value=0.01, max_value=1.0)),
+            saturation_growth=draw(st.floats(min_value=1.0, max_value=3.0)),
+            max_drop=draw(st.floats(min_value=0.01, max_value=1.0)),
+        )
     assert p.problems() == []
     return p
 
@@ -108,11 +110,9 @@ def test_bank_equals_loop_of_single_filters(ps, data):
         # What the loop passes: the cap in force (NaN: unknown) and the throttled share.
         cap = [data.draw(caps) for _ in idx] if data.draw(st.booleans()) else None
         thr = [data.draw(shares) for _ in idx] if data.draw(st.booleans()) else None
-        r = bank.step(
-            np.array([slots[i] for i in idx]), np.array(ys),
-            None if cap is None else np.array([np.nan if c is None else c for c in cap]),
-            None if thr is None else np.array([np.nan if t is None else t for t in thr]),
-        )  # fmt: skip
+        cap_pct = None if cap is None else np.array([np.nan if c is None else c for c in cap])
+        share = None if thr is None else np.array([np.nan if t is None else t for t in thr])
+        r = bank.step(np.array([slots[i] for i in idx]), np.array(ys), cap_pct, share)
         for j, i in enumerate(idx):
             before = refs[i].allocation
             pred, alloc = refs[i].step(
@@ -142,20 +142,49 @@ def test_mimo_with_one_domain_and_fixed_w_equals_siso(p, ys):
 @settings(max_examples=200, deadline=None)
 @given(
     st.sampled_from(PAPER_FILTERS),
-    st.floats(min_value=-100, max_value=400),
     st.floats(min_value=0.01, max_value=1000),
-    usage,
+    st.floats(min_value=-500, max_value=500),
     st.floats(min_value=0.1, max_value=10),
 )
-def test_mimo_update_n1_equals_siso_update(kind, x_prior, p_prior, y, v):
+def test_each_filters_mimo_gain_with_one_domain_equals_its_siso_gain(name, p_prior, e, v):
+    f = filters.get(name)
     theta = 0.5 / v
-    code = KIND_CODES[kind]
-    xs, ps, ks = siso_update(
-        np.array([code]), np.array([x_prior]), np.array([p_prior]), np.array([3.0]),
-        np.array([y]), np.array([v]), np.array([theta]), np.array([50.0]),
-    )  # fmt: skip
-    xm, pm, km = mimo_update(
-        code, np.array([x_prior]), np.array([[p_prior]]), np.array([[3.0]]),
-        np.array([y]), v, theta, 50.0,
-    )  # fmt: skip
-    assert np.allclose([xs[0], ps[0], ks[0]], [xm[0], pm[0, 0], km[0, 0]], rtol=1e-9, atol=1e-9)
+    ks, ps = f.siso_gain(
+        np.array([p_prior]),
+        np.array([3.0]),
+        np.array([e]),
+        np.array([v]),
+        np.array([theta]),
+        np.array([50.0]),
+    )
+    km, pm = f.mimo_gain(np.array([[p_prior]]), np.array([[3.0]]), np.array([e]), v, theta, 50.0)
+    assert np.allclose([ks[0], ps[0]], [km[0, 0], pm[0, 0]], rtol=1e-9, atol=1e-9)
+
+
+@settings(max_examples=100, deadline=None)
+@given(
+    st.lists(
+        st.tuples(
+            st.sampled_from(PAPER_FILTERS),
+            st.floats(min_value=-100, max_value=400),
+            st.floats(min_value=0.01, max_value=1000),
+            usage,
+        ),
+        min_size=1,
+        max_size=12,
+    )
+)
+def test_a_mixed_bank_updates_each_domain_with_its_own_filter(domains):
+    names, x_prior, p_prior, y = (np.array(column) for column in zip(*domains, strict=True))
+    n = len(names)
+    v, theta, sigma, p_old = np.full(n, 2.0), np.full(n, 0.2), np.full(n, 50.0), np.full(n, 3.0)
+    index = np.array([PAPER_FILTERS.index(name) for name in names], dtype=np.int8)
+    x, p, k = siso_update(index, x_prior, p_prior, p_old, y, v, theta, sigma)
+    for i, name in enumerate(names):
+        one = slice(i, i + 1)
+        k1, p1 = filters.get(name).siso_gain(
+            p_prior[one], p_old[one], y[one] - x_prior[one], v[one], theta[one], sigma[one]
+        )
+        # equal up to rounding: numpy's vectorised exp may differ from its scalar path by an ulp
+        assert np.allclose([k[i], p[i]], [k1[0], p1[0]], rtol=1e-12, atol=1e-12)
+        assert np.isclose(x[i], x_prior[i] + k1[0] * (y[i] - x_prior[i]), rtol=1e-12, atol=1e-9)

@@ -25,7 +25,13 @@ interval k, per domain (aligned arrays, percent of one pCPU):
 
 from __future__ import annotations
 
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+
 import numpy as np
+
+from viresad.params import FilterParams
 
 MIN_ERRORS = 5  # r's before the quantile replaces the configured c
 MAD_TO_SIGMA = 1.4826  # MAD of a normal distribution x this = its standard deviation
@@ -80,9 +86,12 @@ def robust_noise_variance(
 
 
 def needed_c(
-    prior: np.ndarray, usage: np.ndarray, cap: np.ndarray, is_saturated: np.ndarray,
+    prior: np.ndarray,
+    usage: np.ndarray,
+    cap: np.ndarray,
+    is_saturated: np.ndarray,
     a_min: np.ndarray,
-) -> np.ndarray:  # fmt: skip
+) -> np.ndarray:
     """Step 4's r(k); NaN where the interval's demand bound is within a_min."""
     demand = np.where(is_saturated, np.maximum(usage, cap), usage)
     with np.errstate(all="ignore"):
@@ -119,3 +128,121 @@ def shape_allocation(
     alloc = np.where(is_saturated, np.maximum(base, growth * cap), base)
     alloc = np.maximum(alloc, (1.0 - max_drop) * cap)
     return np.minimum(np.maximum(alloc, a_min), a_max)
+
+
+def v_ceiling(params: FilterParams) -> float:
+    """Step 3's upper bound on an estimated V: H-infinity needs theta V < 1, eq. (condition)."""
+    if params.predicting == "hinf" and params.theta > 0:
+        return HINF_V_SHARE / params.theta
+    return math.inf
+
+
+class Inactive:
+    """No stepped domain is adaptive: every hook hands its input back (the bank's fast path)."""
+
+    def __init__(self, y: np.ndarray) -> None:
+        self.saturated = np.zeros(len(y), dtype=bool)
+        self.y_seen = y
+
+    def noise_variance(self, v: np.ndarray, z_hist: np.ndarray, count: np.ndarray) -> np.ndarray:
+        return v
+
+    def censored(
+        self, x: np.ndarray, p_post: np.ndarray, gain: np.ndarray, p_prior: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        return x, p_post, gain
+
+    def headroom(self, c: np.ndarray, x_prior: np.ndarray, y: np.ndarray) -> np.ndarray:
+        return c
+
+    def shape(self, alloc: np.ndarray) -> np.ndarray:
+        return alloc
+
+
+@dataclass(frozen=True)
+class Steps:
+    """Steps 1-5 for one interval of a SISO bank, where `adaptive` (arrays aligned with the
+    stepped domains). The bank builds it with `start` (steps 1 and 2's bound) and calls each
+    hook at its place in Algorithm 1; a hook keeps the other domains' values as they are."""
+
+    adaptive: np.ndarray  # which stepped domains run filter: adaptive
+    par: Mapping[str, np.ndarray]  # the stepped domains' parameters, by FilterParams field
+    cap: np.ndarray  # the cap in force; the bank's own allocation where unknown
+    saturated: np.ndarray  # step 1
+    y_seen: np.ndarray  # step 2: the usage the filter is given
+    v_window: np.ndarray
+    v_max: np.ndarray  # v_ceiling of each domain
+    estimate_v: np.ndarray
+    error_window: np.ndarray
+    r_hist: np.ndarray  # the bank's r(k) history, newest first, every slot
+    rows: slice | np.ndarray  # the stepped domains' rows of r_hist
+
+    @classmethod
+    def start(
+        cls,
+        adaptive: np.ndarray,
+        par: Mapping[str, np.ndarray],
+        y: np.ndarray,
+        x_prior: np.ndarray,
+        cap: np.ndarray | None,
+        throttled: np.ndarray | None,
+        in_force: np.ndarray,
+        *,
+        v_window: np.ndarray,
+        v_max: np.ndarray,
+        estimate_v: np.ndarray,
+        error_window: np.ndarray,
+        r_hist: np.ndarray,
+        rows: slice | np.ndarray,
+    ) -> Steps:
+        """Step 1; then step 2's bound: a saturated domain's usage is a lower bound on its
+        demand, what was seen, or what was already believed if more."""
+        cap_now = in_force if cap is None else np.asarray(cap, dtype=float)
+        cap_now = np.where(np.isfinite(cap_now), cap_now, in_force)
+        share = np.full(len(y), np.nan) if throttled is None else np.asarray(throttled, float)
+        sat = adaptive & saturated(
+            y, cap_now, par["saturation_margin"], share, par["throttle_threshold"]
+        )
+        y_seen = np.where(sat, np.maximum(y, x_prior), y)
+        slot_state = (v_window, v_max, estimate_v, error_window, r_hist, rows)
+        return cls(adaptive, par, cap_now, sat, y_seen, *slot_state)
+
+    def noise_variance(self, v: np.ndarray, z_hist: np.ndarray, count: np.ndarray) -> np.ndarray:
+        """Step 3: V where estimate_v, from the bank's difference history, in [v, v_max]."""
+        v_hat = robust_noise_variance(z_hist, count, self.v_window, v)
+        v_hat = np.maximum(v, np.minimum(v_hat, self.v_max))
+        return np.where(self.adaptive & self.estimate_v, v_hat, v)
+
+    def censored(
+        self, x: np.ndarray, p_post: np.ndarray, gain: np.ndarray, p_prior: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Step 2 after the update: a censored measurement teaches nothing, x(k|k) = the bound
+        and P(k|k) = P(k|k-1)."""
+        sat = self.saturated
+        return (
+            np.where(sat, self.y_seen, x),
+            np.where(sat, p_prior, p_post),
+            np.where(sat, 0.0, gain),
+        )
+
+    def headroom(self, c: np.ndarray, x_prior: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Step 4: r(k) of the prediction made for this interval joins the history; c(k+1)."""
+        p = self.par
+        r_hist = self.r_hist[self.rows]  # a view when rows is a slice
+        r_hist[:, 1:] = r_hist[:, :-1]
+        r_hist[:, 0] = needed_c(x_prior, y, self.cap, self.saturated, p["a_min"])
+        if not isinstance(self.rows, slice):
+            self.r_hist[self.rows] = r_hist
+        chosen = choose_c(
+            r_hist, self.error_window, p["target_exceedance"], c, p["c_min"], p["c_max"]
+        )
+        return np.where(self.adaptive, chosen, c)
+
+    def shape(self, alloc: np.ndarray) -> np.ndarray:
+        """Step 5 on eq. (stoch4)'s allocation."""
+        p = self.par
+        growth, max_drop = p["saturation_growth"], p["max_drop"]
+        shaped = shape_allocation(
+            alloc, self.cap, self.saturated, growth, max_drop, p["a_min"], p["a_max"]
+        )
+        return np.where(self.adaptive, shaped, alloc)

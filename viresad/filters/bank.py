@@ -2,7 +2,8 @@
 
 One call per control interval follows Algorithm 1 for every domain at once:
   1. noise    z(k) = y(k) - y(k-1); W(k) by eq. (variance) / (covariance), W0 until T z's exist
-  2. update   K, x(k|k), P(k|k) (filters.py), then optional clamp of x(k|k) to [0, a_max]
+  2. update   K(k) and P(k|k) of the domain's filter (the registry in filters/__init__.py),
+              x(k|k) = x(k|k-1) + K(k) (y(k) - x(k|k-1)), then optional clamp to [0, a_max]
   3. predict  x(k+1|k) = x(k|k), P(k+1|k) = P(k|k) + W(k)   (A = I)
   4. allocate a(k+1) by eq. (stoch4) (allocation.py)
 Before the first interval: x = x0, P = P0, x(1|0) = x0, P(1|0) = P0 + W0, a(1) from x0.
@@ -17,16 +18,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from viresad import filters
 from viresad.allocation import allocate
 from viresad.filters import adaptive as ad
-from viresad.filters._paper import (
-    HINF,
-    KIND_CODES,
-    mimo_process_noise,
-    mimo_update,
-    siso_process_noise,
-    siso_update,
-)
+from viresad.filters.noise import mimo_process_noise, siso_process_noise
 from viresad.params import ADAPTIVE, FilterParams, GroupSpec
 
 
@@ -42,14 +37,60 @@ class StepResult:
     saturated: np.ndarray  # adaptive: usage was at the cap in force (censored); else False
 
 
+def siso_update(
+    filter_index: np.ndarray,
+    x_prior: np.ndarray,
+    p_prior: np.ndarray,
+    p_post_old: np.ndarray,
+    y: np.ndarray,
+    v: np.ndarray,
+    theta: np.ndarray,
+    sigma: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Update phase for a bank of SISO filters; returns (x(k|k), P(k|k), K(k)), unclamped.
+
+    `filter_index` is each domain's filter as an index into PAPER_FILTERS; domains are grouped
+    by filter, and each group goes through that filter's `siso_gain`.
+    """
+    innovation = y - x_prior
+    first = filter_index[0] if len(filter_index) else 0
+    if np.all(filter_index == first):  # one filter on the whole host (the usual case)
+        gain, p_post = filters.get(filters.PAPER_FILTERS[first]).siso_gain(
+            p_prior, p_post_old, innovation, v, theta, sigma
+        )
+        return x_prior + gain * innovation, p_post, gain
+    gain = np.empty_like(x_prior)
+    p_post = np.empty_like(p_prior)
+    for index in np.unique(filter_index):
+        m = filter_index == index
+        gain[m], p_post[m] = filters.get(filters.PAPER_FILTERS[index]).siso_gain(
+            p_prior[m], p_post_old[m], innovation[m], v[m], theta[m], sigma[m]
+        )
+    return x_prior + gain * innovation, p_post, gain
+
+
 class SisoBank:
     """Independent SISO filters, one array element per slot; slots are reused after removal."""
 
+    # FilterParams' numeric fields, one array each (x0 holds the initial estimate)
     _PARAM_FIELDS = (
-        "p0", "w0", "v", "theta", "sigma", "c", "a_min", "a_max", "x0",
-        "target_exceedance", "c_min", "c_max", "saturation_margin", "throttle_threshold",
-        "saturation_growth", "max_drop",
-    )  # fmt: skip
+        "p0",
+        "w0",
+        "v",
+        "theta",
+        "sigma",
+        "c",
+        "a_min",
+        "a_max",
+        "x0",
+        "target_exceedance",
+        "c_min",
+        "c_max",
+        "saturation_margin",
+        "throttle_threshold",
+        "saturation_growth",
+        "max_drop",
+    )
 
     def __init__(self, capacity: int = 16) -> None:
         self._size = 0
@@ -60,18 +101,20 @@ class SisoBank:
 
     def _alloc_arrays(self, cap: int) -> None:
         f = lambda: np.zeros(cap)  # noqa: E731
-        self.kind = np.zeros(cap, dtype=np.int8)
+        self.filter_index = np.zeros(cap, dtype=np.int8)  # into filters.PAPER_FILTERS
         self.window = np.full(cap, 2, dtype=np.int64)
+        self.z_len = np.full(cap, 2, dtype=np.int64)  # differences kept: window, or v_window
         self.clamp = np.zeros(cap, dtype=bool)
         self.floor = np.zeros(cap, dtype=bool)
         self.adaptive = np.zeros(cap, dtype=bool)
         self.estimate_v = np.zeros(cap, dtype=bool)
         self.v_window = np.full(cap, 3, dtype=np.int64)
+        self.v_max = np.full(cap, np.inf)
         self.error_window = np.full(cap, 5, dtype=np.int64)
         self.r_hist = np.full((cap, self._emax), np.nan)  # adaptive's r, newest first
         self.par = {name: f() for name in self._PARAM_FIELDS}
-        self.x_post, self.p_post, self.x_prior, self.p_prior = f(), f(), f(), f()
-        self.y_prev, self.alloc, self.gain = f(), f(), f()
+        self.p_post, self.x_prior, self.p_prior = f(), f(), f()
+        self.y_prev, self.alloc = f(), f()
         self.has_prev = np.zeros(cap, dtype=bool)
         self.z_count = np.zeros(cap, dtype=np.int64)
         self.z_hist = np.zeros((cap, self._tmax))  # newest first
@@ -80,7 +123,7 @@ class SisoBank:
     def _grow(self, cap: int, tmax: int, emax: int) -> None:
         old = {k: v for k, v in vars(self).items() if isinstance(v, np.ndarray)}
         old_par = self.par
-        n_old = len(self.kind)
+        n_old = len(self.filter_index)
         self._tmax, self._emax = tmax, emax
         self._alloc_arrays(cap)
         for name, arr in old.items():
@@ -94,7 +137,7 @@ class SisoBank:
 
     @property
     def capacity(self) -> int:
-        return len(self.kind)
+        return len(self.filter_index)
 
     def add(self, params: FilterParams) -> int:
         """Register a domain; returns its slot, initialised as before the first interval."""
@@ -105,17 +148,20 @@ class SisoBank:
             self._size += 1
         need_cap = max(self.capacity, 2 * self.capacity if slot >= self.capacity else 0)
         is_adaptive = params.filter == ADAPTIVE
-        need_t = max(self._tmax, params.window, params.v_window if is_adaptive else 0)
+        z_len = max(params.window, params.v_window if is_adaptive else 0)
+        need_t = max(self._tmax, z_len)
         need_e = max(self._emax, params.error_window if is_adaptive else 0)
         if need_cap != self.capacity or need_t != self._tmax or need_e != self._emax:
             self._grow(need_cap, need_t, need_e)
-        self.kind[slot] = KIND_CODES[params.predicting]
+        self.filter_index[slot] = filters.PAPER_FILTERS.index(params.predicting)
         self.window[slot] = params.window
+        self.z_len[slot] = z_len
         self.clamp[slot] = params.clamp_state
         self.floor[slot] = params.floor_at_usage
         self.adaptive[slot] = is_adaptive
         self.estimate_v[slot] = params.estimate_v
         self.v_window[slot] = params.v_window
+        self.v_max[slot] = ad.v_ceiling(params)
         self.error_window[slot] = params.error_window
         for name in self._PARAM_FIELDS:
             self.par[name][slot] = (
@@ -134,13 +180,12 @@ class SisoBank:
     def reset(self, slot: int) -> None:
         """Start one domain over (a reboot) without touching the others."""
         p = self.par
-        self.x_post[slot] = self.x_prior[slot] = p["x0"][slot]
+        self.x_prior[slot] = p["x0"][slot]
         self.p_post[slot] = p["p0"][slot]
         self.p_prior[slot] = p["p0"][slot] + p["w0"][slot]
         self.has_prev[slot] = False
         self.z_count[slot] = 0
         self.z_hist[slot] = 0.0
-        self.gain[slot] = 0.0
         self.y_prev[slot] = 0.0
         self.r_hist[slot] = np.nan
         self.alloc[slot] = allocate(
@@ -161,100 +206,103 @@ class SisoBank:
         throttled share of CFS periods (NaN where the backend does not count it); only
         adaptive domains read them.
         """
-        slots = np.asarray(slots, dtype=np.int64)
+        s = _rows(np.asarray(slots, dtype=np.int64))
         y = np.asarray(y, dtype=float)
-        m = len(slots)
-        # The usual case, every domain in slot order, works on views instead of copies.
-        contiguous = (
-            m > 0
-            and slots[0] == 0
-            and slots[-1] == m - 1
-            and (m == 1 or bool(np.all(np.diff(slots) == 1)))
-        )
-        s: slice | np.ndarray = slice(0, m) if contiguous else slots
         p = {name: arr[s] for name, arr in self.par.items()}
         in_force = self.alloc[s].copy()
-        x_prior = self.x_prior[s]
-        adaptive = self.adaptive[s]
-        any_adaptive = bool(adaptive.any())
-        if any_adaptive:  # adaptive.py steps 1-2: a saturated domain's usage is a bound
-            cap_now = in_force if cap is None else np.asarray(cap, dtype=float)
-            cap_now = np.where(np.isfinite(cap_now), cap_now, in_force)
-            share = np.full(m, np.nan) if throttled is None else np.asarray(throttled, float)
-            sat = adaptive & ad.saturated(
-                y, cap_now, p["saturation_margin"], share, p["throttle_threshold"]
-            )
-            y_seen = np.where(sat, np.maximum(y, x_prior), y)
-        else:
-            sat = np.zeros(m, dtype=bool)
-            y_seen = y
-
-        # 1. noise. A domain without a previous measurement shifts in z = 0 (its history is
-        # all zeros after reset, and W = W0 until it has T differences, so this is inert).
-        has_prev = self.has_prev[s]
-        hist = self.z_hist[s]
-        z = np.where(has_prev, y_seen - self.y_prev[s], 0.0)
-        hist[:, 1:] = hist[:, :-1]
-        hist[:, 0] = z
+        x_prior, p_prior, p_post_old = self.x_prior[s], self.p_prior[s], self.p_post[s]
         window = self.window[s]
-        count = np.minimum(self.z_count[s] + has_prev, self._tmax)
-        longest = np.where(adaptive, np.maximum(window, self.v_window[s]), window)
-        short = np.flatnonzero(longest < self._tmax)
-        if len(short):  # forget what just left the longest window a domain uses
-            hist[short, longest[short]] = 0.0
-        w = np.where(count >= window, siso_process_noise(hist, window), p["w0"])
-        v = p["v"]
-        if any_adaptive:  # adaptive.py step 3
-            v_hat = ad.robust_noise_variance(hist, count, self.v_window[s], v)
-            with np.errstate(all="ignore"):
-                hinf_cap = np.where(p["theta"] > 0, ad.HINF_V_SHARE / p["theta"], np.inf)
-            v_hat = np.where(self.kind[s] == HINF, np.maximum(v, np.minimum(v_hat, hinf_cap)),
-                             v_hat)  # fmt: skip
-            v = np.where(adaptive & self.estimate_v[s], v_hat, v)
+        # adaptive.py steps 1-2: a saturated domain's usage is only a bound on its demand
+        adapt = self._adaptive_steps(s, p, y, x_prior, cap, throttled, in_force)
+        y_seen = adapt.y_seen  # what the filters are given
 
-        # 2. update; a censored measurement teaches nothing: x >= what was seen, P stays.
+        # 1. noise: z(k) joins the history; W(k) by eq. (variance), W0 until T z's exist
+        z_hist, count = self._push_difference(s, y_seen)
+        w = np.where(count >= window, siso_process_noise(z_hist, window), p["w0"])
+        v = adapt.noise_variance(p["v"], z_hist, count)  # adaptive.py step 3
+
+        # 2. update (a censored measurement teaches nothing), then the model's range of x
         x, p_post, gain = siso_update(
-            self.kind[s], x_prior, self.p_prior[s], self.p_post[s], y_seen,
-            v, p["theta"], p["sigma"],
-        )  # fmt: skip
-        if any_adaptive:
-            x = np.where(sat, y_seen, x)
-            p_post = np.where(sat, self.p_prior[s], p_post)
-            gain = np.where(sat, 0.0, gain)
+            self.filter_index[s], x_prior, p_prior, p_post_old, y_seen, v, p["theta"], p["sigma"]
+        )
+        x, p_post, gain = adapt.censored(x, p_post, gain, p_prior)
         x = np.where(self.clamp[s], np.clip(x, 0.0, p["a_max"]), x)
 
-        # 3. predict (A = I) and 4. allocate
-        c = p["c"]
-        if any_adaptive:  # adaptive.py step 4
-            r_hist = self.r_hist[s]
-            r_hist[:, 1:] = r_hist[:, :-1]
-            r_hist[:, 0] = ad.needed_c(x_prior, y, cap_now, sat, p["a_min"])
-            if not contiguous:
-                self.r_hist[s] = r_hist
-            c_adaptive = ad.choose_c(
-                r_hist, self.error_window[s], p["target_exceedance"], c, p["c_min"], p["c_max"]
-            )
-            c = np.where(adaptive, c_adaptive, c)
-        alloc = allocate(x, y, c, p["a_min"], p["a_max"], self.floor[s])
-        if any_adaptive:  # adaptive.py step 5
-            shaped = ad.shape_allocation(
-                alloc, cap_now, sat, p["saturation_growth"], p["max_drop"],
-                p["a_min"], p["a_max"],
-            )  # fmt: skip
-            alloc = np.where(adaptive, shaped, alloc)
+        # 3. predict (A = I): x(k+1|k) = x(k|k), P(k+1|k) = P(k|k) + W(k)
+        prediction, p_next = x, p_post + w
 
-        if not contiguous:
-            self.z_hist[s] = hist
+        # 4. allocate a(k+1), eq. (stoch4), with adaptive's headroom c and move limits
+        c = adapt.headroom(p["c"], x_prior, y)
+        alloc = adapt.shape(allocate(prediction, y, c, p["a_min"], p["a_max"], self.floor[s]))
+
+        self.x_prior[s], self.p_prior[s], self.p_post[s] = prediction, p_next, p_post
+        self.alloc[s] = alloc
+        return StepResult(in_force, prediction, alloc, gain, c.copy(), adapt.saturated)
+
+    def _adaptive_steps(
+        self,
+        s: slice | np.ndarray,
+        p: dict[str, np.ndarray],
+        y: np.ndarray,
+        x_prior: np.ndarray,
+        cap: np.ndarray | None,
+        throttled: np.ndarray | None,
+        in_force: np.ndarray,
+    ) -> ad.Steps | ad.Inactive:
+        adaptive = self.adaptive[s]
+        if not adaptive.any():
+            return ad.Inactive(y)
+        return ad.Steps.start(
+            adaptive,
+            p,
+            y,
+            x_prior,
+            cap,
+            throttled,
+            in_force,
+            v_window=self.v_window[s],
+            v_max=self.v_max[s],
+            estimate_v=self.estimate_v[s],
+            error_window=self.error_window[s],
+            r_hist=self.r_hist,
+            rows=s,
+        )
+
+    def _push_difference(
+        self, s: slice | np.ndarray, y: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """z(k) = y(k) - y(k-1) into each row's history (newest first); returns the rows and
+        how many differences each has. A domain without a previous measurement shifts in
+        z = 0 (its history is all zeros after reset, and W = W0 until it has T differences,
+        so this is inert)."""
+        has_prev = self.has_prev[s]
+        z_hist = self.z_hist[s]
+        z = np.where(has_prev, y - self.y_prev[s], 0.0)
+        z_hist[:, 1:] = z_hist[:, :-1]
+        z_hist[:, 0] = z
+        count = np.minimum(self.z_count[s] + has_prev, self._tmax)
+        z_len = self.z_len[s]
+        short = np.flatnonzero(z_len < self._tmax)
+        if len(short):  # forget what just left the longest window a domain uses
+            z_hist[short, z_len[short]] = 0.0
+        if not isinstance(s, slice):  # fancy indexing made a copy
+            self.z_hist[s] = z_hist
         self.z_count[s] = count
         self.has_prev[s] = True
-        self.y_prev[s] = y_seen
-        self.x_post[s] = x
-        self.p_post[s] = p_post
-        self.x_prior[s] = x
-        self.p_prior[s] = p_post + w
-        self.gain[s] = gain
-        self.alloc[s] = alloc
-        return StepResult(in_force, x, alloc, gain, c.copy(), sat)
+        self.y_prev[s] = y
+        return z_hist, count
+
+
+def _rows(slots: np.ndarray) -> slice | np.ndarray:
+    """The usual case, every domain in slot order, as a slice: the step works on views."""
+    m = len(slots)
+    contiguous = (
+        m > 0
+        and slots[0] == 0
+        and slots[-1] == m - 1
+        and (m == 1 or bool(np.all(np.diff(slots) == 1)))
+    )
+    return slice(0, m) if contiguous else slots
 
 
 class MimoGroup:
@@ -265,22 +313,21 @@ class MimoGroup:
             raise ValueError("a MIMO group needs at least one domain")
         self.params = params
         self.n = n
-        self.kind = KIND_CODES[params.filter]
+        self.filter = filters.get(params.filter)
         self.reset()
 
     def reset(self) -> None:
         p, n = self.params, self.n
         x0 = p.initial_estimate
-        self.x_post = np.full(n, x0)
-        self.x_prior = self.x_post.copy()
+        self.x_prior = np.full(n, x0)
         self.p_post = p.p0 * np.eye(n)
         self.p_prior = (p.p0 + p.w0) * np.eye(n)
         self.y_prev: np.ndarray | None = None
         self.z_hist: list[np.ndarray] = []
-        self.gain = np.zeros((n, n))
         self.alloc = np.full(n, allocate(x0, 0.0, p.c, p.a_min, p.a_max, False))
 
     def process_noise(self) -> np.ndarray:
+        """W(k) by eq. (covariance) over the last T difference vectors, W0 until T exist."""
         if len(self.z_hist) >= self.params.window:
             return mimo_process_noise(np.asarray(self.z_hist))
         return self.params.w0 * np.eye(self.n)
@@ -289,26 +336,35 @@ class MimoGroup:
         p = self.params
         y = np.asarray(y, dtype=float)
         in_force = self.alloc.copy()
+
+        # 1. noise
         if self.y_prev is not None:
             self.z_hist.append(y - self.y_prev)
             del self.z_hist[: -p.window]
+        self.y_prev = y
         w = self.process_noise()
-        x, p_post, k = mimo_update(
-            self.kind, self.x_prior, self.p_prior, self.p_post, y, p.v, p.theta, p.sigma
-        )
+
+        # 2. update; P is symmetrised against rounding drift; then the model's range of x
+        e = y - self.x_prior
+        k, p_post = self.filter.mimo_gain(self.p_prior, self.p_post, e, p.v, p.theta, p.sigma)
+        p_post = 0.5 * (p_post + p_post.T)
+        x = self.x_prior + k @ e
         if p.clamp_state:
             x = np.clip(x, 0.0, p.a_max)
+
+        # 3. predict (A = I): x(k+1|k) = x(k|k), P(k+1|k) = P(k|k) + W(k)
+        self.x_prior, self.p_prior, self.p_post = x, p_post + w, p_post
+
+        # 4. allocate a(k+1), eq. (stoch4)
         self.alloc = allocate(x, y, p.c, p.a_min, p.a_max, p.floor_at_usage)
-        self.y_prev = y
-        self.x_post = x
-        self.x_prior = x.copy()
-        self.p_post = p_post
-        self.p_prior = p_post + w
-        self.gain = k
         return StepResult(
-            in_force, x.copy(), self.alloc.copy(), np.diag(k).copy(),
-            np.full(self.n, p.c), np.zeros(self.n, dtype=bool),
-        )  # fmt: skip
+            in_force,
+            x.copy(),
+            self.alloc.copy(),
+            np.diag(k).copy(),
+            np.full(self.n, p.c),
+            np.zeros(self.n, dtype=bool),
+        )
 
 
 @dataclass(frozen=True)
@@ -355,12 +411,6 @@ class DomainBank:
             for i, d in enumerate(g.domains):
                 self._group_of[d] = (g.name, i)
 
-    def __contains__(self, name: str) -> bool:
-        return name in self._slot or name in self._group_of
-
-    def names(self) -> list[str]:
-        return [*self._slot, *self._group_of]
-
     def _ensure(self, name: str) -> None:
         if name not in self._slot and name not in self._group_of:
             self._slot[name] = self._siso.add(self._params_for(name))
@@ -378,14 +428,6 @@ class DomainBank:
             self._siso.remove(self._slot.pop(name))
         elif name in self._group_of:
             self.reset(name)
-
-    def allocation(self, name: str) -> float:
-        """The allocation currently in force for `name` (a(1) before any measurement)."""
-        self._ensure(name)
-        if name in self._group_of:
-            g, i = self._group_of[name]
-            return float(self._groups[g].alloc[i])
-        return float(self._siso.alloc[self._slot[name]])
 
     def step(
         self,
@@ -409,11 +451,9 @@ class DomainBank:
         parts = []
         if len(order):
             slots = np.fromiter((self._slot[names[i]] for i in order), np.int64, len(order))
-            parts.append((order, self._siso.step(
-                slots, usage[order],
-                None if cap is None else np.asarray(cap, dtype=float)[order],
-                None if throttled is None else np.asarray(throttled, dtype=float)[order],
-            )))  # fmt: skip
+            cap_s = None if cap is None else np.asarray(cap, dtype=float)[order]
+            throttled_s = None if throttled is None else np.asarray(throttled, dtype=float)[order]
+            parts.append((order, self._siso.step(slots, usage[order], cap_s, throttled_s)))
         for g, positions in grouped.items():
             group = self._groups[g]
             if len(positions) < group.n:
