@@ -19,14 +19,12 @@ from __future__ import annotations
 import os
 import sys
 import time
-from pathlib import Path
 
 import pytest
+from support.paths import REPO
 
-REPO = Path(__file__).resolve().parents[2]
-sys.path.insert(0, str(REPO))
-
-from realxen import host as rx  # noqa: E402
+sys.path.insert(0, str(REPO))  # realxen/ is a top-level folder, not part of the package
+from realxen import host as rx
 
 pytestmark = pytest.mark.realxen
 
