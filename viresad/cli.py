@@ -234,6 +234,11 @@ def main(argv: Sequence[str] | None = None) -> int:
             _parser().error("--config FILE is required to run the daemon (see config/demo.yaml)")
         config = load(args.config)
         if args.check:
+            from viresad.backends import host_problems
+
+            # Warnings only: a file may be checked on another machine than its host.
+            for problem in host_problems(config):
+                print(f"viresad: warning: {problem}", file=sys.stderr)
             print(f"{args.config}: configuration is valid")
             return 0
         from viresad.daemon import run_daemon

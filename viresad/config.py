@@ -4,25 +4,31 @@ Loading is all-or-nothing: every problem is collected and reported with file, li
 and key path, and nothing starts unless the whole file is valid. PyYAML's traps are caught:
 duplicate keys are rejected (PyYAML keeps the last silently), and numbers that YAML 1.1
 reads as strings (`1e3`) are reported as such.
+
+Each setting is declared once, on its field (`viresad.declare.setting`): `Check.declared`
+applies the declared type, choices and range, `apply_reload` the restart flags. The
+backend sections (`xen:`, `fake:`, `cgroup:`) belong to their backend modules: this module
+only iterates over the registry (viresad.backends), which parses each and checks the
+rules that hold for the selected backend.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, field, fields, is_dataclass, replace
 from pathlib import Path
 from types import MappingProxyType
 from typing import Any
 
 import yaml
 
+from viresad import backends
+from viresad.declare import check, declaration, setting
 from viresad.params import FilterParams, GroupSpec, group_params
 
-BACKENDS = ("xen", "fake", "cgroup")
 ON_EXIT = ("leave", "restore", "uncap")
 LOG_LEVELS = ("debug", "info", "warning", "error")
-DEMAND_MODELS = ("constant", "step", "sine", "trace", "wl1", "wl2")
 
 
 class ConfigError(Exception):
@@ -34,61 +40,12 @@ class ConfigError(Exception):
 
 
 @dataclass(frozen=True)
-class XenConfig:
-    xl: str = "/usr/sbin/xl"
-    xentop: str = "/usr/sbin/xentop"
-    timeout_s: float = 5.0  # per xl call
-
-
-@dataclass(frozen=True)
-class CgroupConfig:
-    """Each configured cgroup is a "domain" (KVM guests under machine.slice, containers)."""
-
-    root: str = "/sys/fs/cgroup"  # where cgroups are mounted; v1 or v2 is detected there
-    period_us: int = 100_000  # CFS period used when writing a quota
-    domains: tuple[tuple[str, str], ...] = ()  # (domain name, cgroup path under the root)
-
-
-@dataclass(frozen=True)
-class DemandConfig:
-    """A simulated domain's CPU demand, percent of one pCPU (see backends/fake.py)."""
-
-    model: str = "constant"
-    pct: float = 30.0  # constant level; step: level before the step; sine: mean
-    step_pct: float = 60.0  # step: level after the step
-    at_s: float = 60.0  # step: when
-    amplitude_pct: float = 20.0  # sine
-    period_s: float = 120.0  # sine
-    path: str = ""  # trace: a replay-format CSV
-    trace_domain: str = ""  # trace: which domain of the file ("" = the first)
-    clients: int = 700  # wl1/wl2: the paper's base client count
-    step_clients: int = 500  # wl1/wl2: added at samples 10 and 30 for ~15 samples
-    pct_per_client: float = 0.05  # wl1/wl2: CPU demand of one client, %
-
-
-@dataclass(frozen=True)
-class FakeDomainConfig:
-    name: str
-    vcpus: int = 1
-    demand: DemandConfig = field(default_factory=DemandConfig)
-    noise_pct: float = 2.0  # std-dev of per-second demand noise
-    cap_pct: int = 0  # cap found at start (0 = uncapped)
-    service_time_s: float = 0.04  # queue RT model: one request on an idle domain
-
-
-@dataclass(frozen=True)
-class FakeConfig:
-    speedup: float = 1.0  # virtual seconds per real second
-    seed: int = 1
-    rt_model: str = "queue"  # queue (processor sharing) | plant (the authors' simulation)
-    domains: tuple[FakeDomainConfig, ...] = (
-        FakeDomainConfig("web", demand=DemandConfig(model="wl1")),
-    )
-
-
-@dataclass(frozen=True)
 class MetricsConfig:
-    listen: str = "127.0.0.1:9717"  # "" disables the endpoint
+    listen: str = setting(
+        "127.0.0.1:9717",
+        'HOST:PORT of the Prometheus endpoint (/metrics); "" disables it.',
+        restart=True,
+    )
 
     @property
     def address(self) -> tuple[str, int] | None:
@@ -100,23 +57,73 @@ class MetricsConfig:
 
 @dataclass(frozen=True)
 class Config:
+    """The whole file. Each registered backend's section (`xen:`, `fake:`, `cgroup:`) is in
+    `sections`, by backend name, its defaults when the file has none."""
+
     source: str = "<defaults>"
-    backend: str = "fake"
-    xen: XenConfig = field(default_factory=XenConfig)
-    fake: FakeConfig = field(default_factory=FakeConfig)
-    cgroup: CgroupConfig = field(default_factory=CgroupConfig)
-    sample_period: float = 1.0  # seconds between samples
-    interval: float = 5.0  # seconds per control interval
+    # The choices are the registered backends' names (viresad.backends.names()).
+    backend: str = setting(
+        "fake", "Where the domains are: a registered backend (xen, fake, cgroup).", restart=True
+    )
+    sections: Mapping[str, object] = setting(
+        help="One section per registered backend, its top-level key the backend's name.",
+        factory=lambda: MappingProxyType({}),
+    )
+    sample_period: float = setting(
+        1.0, "Seconds between CPU samples.", unit="s", minimum=0, min_open=True, restart=True
+    )
+    interval: float = setting(
+        5.0,
+        "Seconds per control interval (a whole multiple of sample_period).",
+        unit="s",
+        minimum=0,
+        min_open=True,
+        restart=True,
+    )
     controller: FilterParams = field(default_factory=FilterParams)
     domains: Mapping[str, FilterParams] = field(default_factory=lambda: MappingProxyType({}))
     groups: tuple[GroupSpec, ...] = ()
-    exclude: frozenset[str] = frozenset()
-    dry_run: bool = False
-    # Skip writes that move a cap by less than this (percent points); 1 = every change.
-    min_cap_change: int = 1
+    exclude: frozenset[str] = setting(
+        help="Domains never capped nor sampled (e.g. a backup VM).", factory=frozenset
+    )
+    dry_run: bool = setting(False, "Compute and report caps, never write one.")
+    min_cap_change: int = setting(
+        1,
+        "Skip a cap write that moves the cap by less than this; 1 writes every change.",
+        unit="% of one pCPU",
+        minimum=1,
+    )
     metrics: MetricsConfig = field(default_factory=MetricsConfig)
-    on_exit: str = "leave"
-    log_level: str = "info"
+    on_exit: str = setting(
+        "leave",
+        "Caps at stop: leave them, restore the ones found at start, or uncap.",
+        choices=ON_EXIT,
+    )
+    log_level: str = setting("info", "Least severe log messages written.", choices=LOG_LEVELS)
+
+    def __post_init__(self) -> None:
+        # Every registered backend has its section, in registry order: defaults fill in
+        # the ones not given, so Config(sections={"fake": ...}) is a whole config.
+        given = dict(self.sections)
+        sections = {}
+        for spec in backends.specs():
+            section = given.pop(spec.name, None)
+            if section is None:
+                section = spec.section()
+            elif not isinstance(section, spec.section):
+                raise TypeError(f"section {spec.name!r} must be a {spec.section.__name__}")
+            sections[spec.name] = section
+        if given:
+            raise ValueError(f"no backend named {', '.join(map(repr, given))}")
+        object.__setattr__(self, "sections", MappingProxyType(sections))
+
+    def section(self, name: str) -> Any:
+        """The section of backend `name` (its dataclass, e.g. XenConfig for "xen")."""
+        return self.sections[name]
+
+    def with_sections(self, **sections: object) -> Config:
+        """This config with some backends' sections replaced, by backend name."""
+        return replace(self, sections={**self.sections, **sections})
 
     def params_for(self, name: str) -> FilterParams:
         """SISO parameters of a domain: its own entry under domains:, else the defaults."""
@@ -184,7 +191,10 @@ def _compose(text: str, source: str) -> tuple[Any, dict[Path_, tuple[int, int]],
 # --- validation ----------------------------------------------------------------------------
 
 
-class _Check:
+class Check:
+    """Collects the problems of one file, each with its position (`err`); the helpers below
+    report what they refuse and return what they accept."""
+
     def __init__(self, source: str, marks: dict[Path_, tuple[int, int]]) -> None:
         self.source = source
         self.marks = marks
@@ -276,6 +286,35 @@ class _Check:
                 out[f.name] = checked
         return out
 
+    def declared(self, cls: type, raw: dict[str, Any], path: Path_, skip=()) -> dict:
+        """The values of `raw` that fit their fields' declarations (type, choices, range);
+        each other one is reported and left out, so its field keeps the default."""
+        by_name = {f.name: f for f in fields(cls)}
+        out = {}
+        for name, value in self.dataclass_fields(cls, raw, path, skip).items():
+            problem = check(by_name[name], value)
+            if problem is None:
+                out[name] = value
+            else:
+                self.err((*path, name), problem)
+        return out
+
+    def report(self, path: Path_, problems: list[tuple[Path_, str]]) -> None:
+        """Problems found on an object built from the mapping at `path` (key paths below it)."""
+        for key, message in problems:
+            self.err((*path, *key), message)
+
+
+def declared_problems(obj: Any) -> list[tuple[Path_, str]]:
+    """(key path, message) for every field of a dataclass instance outside its declared type,
+    choices or range: the same rules for an object built in code as for the YAML."""
+    out: list[tuple[Path_, str]] = []
+    for f in fields(obj):
+        problem = check(f, getattr(obj, f.name))
+        if problem is not None:
+            out.append(((f.name,), problem))
+    return out
+
 
 def _kind(value: Any) -> str:
     if value is None:
@@ -295,7 +334,7 @@ FILTER_KEYS = tuple(f.name for f in fields(FilterParams))
 
 
 def _filter_params(
-    chk: _Check, raw: dict[str, Any], path: Path_, base: FilterParams, grouped: bool = False
+    chk: Check, raw: dict[str, Any], path: Path_, base: FilterParams, grouped: bool = False
 ) -> FilterParams:
     """`base` with the values of `raw` (a group's: `group_params`), every problem reported."""
     values = chk.dataclass_fields(FilterParams, raw, path)
@@ -305,148 +344,40 @@ def _filter_params(
     return params
 
 
-def _positive(chk: _Check, value: Any, path: Path_, kind: str = "float") -> Any:
-    v = chk.typed(value, path, kind)
-    if v is not None and v <= 0:
-        chk.err(path, f"must be > 0, got {v!r}")
-        return None
-    return v
+def field_names(cls: type) -> tuple[str, ...]:
+    """The keys of a section: its dataclass's field names."""
+    return tuple(f.name for f in fields(cls))
 
 
-def _fake(chk: _Check, raw: Any, path: Path_) -> FakeConfig:
-    sec = chk.mapping(raw, path, ("speedup", "seed", "rt_model", "domains"))
-    out: dict[str, Any] = {}
-    if "speedup" in sec and (v := _positive(chk, sec["speedup"], (*path, "speedup"))):
-        out["speedup"] = v
-    if "seed" in sec and (v := chk.typed(sec["seed"], (*path, "seed"), "int")) is not None:
-        out["seed"] = v
-    if "rt_model" in sec:
-        out["rt_model"] = chk.choice(sec["rt_model"], (*path, "rt_model"), ("queue", "plant"))
-    if "domains" in sec:
-        dpath = (*path, "domains")
-        doms = chk.mapping(sec["domains"], dpath, tuple(sec["domains"] or ()))
-        if isinstance(sec["domains"], dict) and not doms:
-            chk.err(dpath, "must list at least one simulated domain")
-        specs = []
-        keys = ("vcpus", "demand", "noise_pct", "cap_pct", "service_time_s")
-        for name, body in doms.items():
-            p = (*dpath, name)
-            d = chk.mapping(body, p, keys)
-            vals = chk.dataclass_fields(FakeDomainConfig, d, p, skip=("name", "demand"))
-            if vals.get("vcpus", 1) < 1:
-                chk.err((*p, "vcpus"), "must be >= 1")
-            if vals.get("noise_pct", 0) < 0:
-                chk.err((*p, "noise_pct"), "must be >= 0")
-            if vals.get("service_time_s", 1.0) <= 0:
-                chk.err((*p, "service_time_s"), "must be > 0")
-            if not 0 <= vals.get("cap_pct", 0) <= 100 * vals.get("vcpus", 1):
-                chk.err((*p, "cap_pct"), "must be in [0, 100 x vcpus]")
-            demand = _demand(chk, d.get("demand"), (*p, "demand"))
-            specs.append(FakeDomainConfig(name=name, demand=demand, **vals))
-        out["domains"] = tuple(specs)
-    return FakeConfig(**out)
-
-
-def _cgroup(chk: _Check, raw: Any, path: Path_) -> CgroupConfig:
-    sec = chk.mapping(raw, path, ("root", "period_us", "domains"))
-    vals = chk.dataclass_fields(CgroupConfig, sec, path, skip=("domains",))
-    if "root" in vals and not Path(vals["root"]).is_absolute():
-        chk.err((*path, "root"), f"must be an absolute path, got {vals['root']!r}")
-    if not 1000 <= vals.get("period_us", 100_000) <= 1_000_000:
-        chk.err((*path, "period_us"), "must be in [1000, 1000000] (the kernel's CFS range)")
-    domains: list[tuple[str, str]] = []
-    if "domains" in sec:
-        dpath = (*path, "domains")
-        raw_d = sec["domains"]
-        doms = chk.mapping(raw_d, dpath, tuple(raw_d) if isinstance(raw_d, dict) else ())
-        for name, rel in doms.items():
-            p = (*dpath, name)
-            if chk.typed(rel, p, "str") is None:
-                continue
-            parts = Path(rel).parts
-            if not parts or Path(rel).is_absolute() or ".." in parts:
-                chk.err(p, f"must be a cgroup path below the root, got {rel!r}")
-                continue
-            if any(Path(rel) == Path(other) for _, other in domains):
-                chk.err(p, f"cgroup {rel!r} is already another domain's")
-                continue
-            domains.append((name, rel))
-    return CgroupConfig(domains=tuple(domains), **vals)
-
-
-_DEMAND_KEYS = {
-    "constant": ("pct",),
-    "step": ("pct", "step_pct", "at_s"),
-    "sine": ("pct", "amplitude_pct", "period_s"),
-    "trace": ("path", "trace_domain"),
-    "wl1": ("clients", "step_clients", "pct_per_client"),
-    "wl2": ("clients", "step_clients", "pct_per_client"),
-}
-
-
-def _demand(chk: _Check, raw: Any, path: Path_) -> DemandConfig:
-    if raw is None:
-        return DemandConfig()
-    if not isinstance(raw, dict):
-        chk.err(path, f"must be a mapping with a 'model' key, got {_kind(raw)}")
-        return DemandConfig()
-    model = chk.choice(raw.get("model", "constant"), (*path, "model"), DEMAND_MODELS)
-    if model is None:
-        return DemandConfig()
-    sec = chk.mapping(raw, path, ("model", *_DEMAND_KEYS[model]))
-    vals = chk.dataclass_fields(DemandConfig, sec, path, skip=("model",))
-    for key, v in vals.items():
-        if isinstance(v, float) and v < 0:
-            chk.err((*path, key), f"must be >= 0, got {v:g}")
-    if model == "sine" and vals.get("period_s", 1.0) <= 0:
-        chk.err((*path, "period_s"), "must be > 0")
-    if model == "trace":
-        if not vals.get("path"):
-            chk.err((*path, "path"), "a trace demand needs the path of a CSV trace")
-        elif not Path(vals["path"]).is_absolute():
-            chk.err((*path, "path"), f"must be an absolute path, got {vals['path']!r}")
-    return DemandConfig(model=model, **vals)
-
-
-TOP_KEYS = tuple(f.name for f in fields(Config) if f.name != "source")
+def top_keys() -> tuple[str, ...]:
+    """The keys of the file: Config's own, then one section per registered backend."""
+    own = tuple(name for name in field_names(Config) if name not in ("source", "sections"))
+    return (*own, *backends.names())
 
 
 def build(data: Any, source: str, marks: dict[Path_, tuple[int, int]] | None = None) -> Config:
     """Validate already-parsed data; raises ConfigError listing every problem."""
-    chk = _Check(source, marks or {})
+    chk = Check(source, marks or {})
     if data is not None and not isinstance(data, dict):
         chk.err((), f"the file must be a YAML mapping of settings, got {_kind(data)}")
         raise ConfigError(chk.problems)
-    top = chk.mapping(data, (), TOP_KEYS)
+    top = chk.mapping(data, (), top_keys())
     out: dict[str, Any] = {"source": source}
 
     if "backend" in top:
-        out["backend"] = chk.choice(top["backend"], ("backend",), BACKENDS)
-    if "xen" in top:
-        sec = chk.mapping(top["xen"], ("xen",), ("xl", "xentop", "timeout_s"))
-        vals = chk.dataclass_fields(XenConfig, sec, ("xen",))
-        for tool in ("xl", "xentop"):
-            if tool in vals and not Path(vals[tool]).is_absolute():
-                chk.err(("xen", tool), f"must be an absolute path, got {vals[tool]!r}")
-        if vals.get("timeout_s", 1.0) <= 0:
-            chk.err(("xen", "timeout_s"), "must be > 0")
-        out["xen"] = XenConfig(**vals)
-    if "fake" in top:
-        out["fake"] = _fake(chk, top["fake"], ("fake",))
-    if "cgroup" in top:
-        out["cgroup"] = _cgroup(chk, top["cgroup"], ("cgroup",))
-    for key in ("sample_period", "interval"):
-        if key in top:
-            out[key] = _positive(chk, top[key], (key,))
-    sp = out.get("sample_period", Config.sample_period)
-    iv = out.get("interval", Config.interval)
-    if sp is not None and iv is not None:
-        ratio = iv / sp
+        out["backend"] = chk.choice(top["backend"], ("backend",), backends.names())
+    out.update(chk.declared(Config, top, (), skip=("backend",)))
+    out["sections"] = {
+        spec.name: spec.parse(chk, top[spec.name], (spec.name,))
+        for spec in backends.specs()
+        if spec.name in top
+    }
+    timing = ("sample_period", "interval")
+    if all(key in out or key not in top for key in timing):  # both valid: compare them
+        sp = out.get("sample_period", Config.sample_period)
+        ratio = out.get("interval", Config.interval) / sp
         if ratio < 1 or abs(ratio - round(ratio)) > 1e-9:
             chk.err(("interval",), f"must be a whole multiple of sample_period ({sp:g} s)")
-    backend = out.get("backend") or "fake"
-    if backend == "xen" and sp is not None and sp != int(sp):
-        chk.err(("sample_period",), "must be whole seconds with the xen backend (xentop -d)")
 
     controller = FilterParams()
     if "controller" in top:
@@ -502,37 +433,55 @@ def build(data: Any, source: str, marks: dict[Path_, tuple[int, int]] | None = N
             groups.append(GroupSpec(gname, tuple(members), params))
     out["groups"] = tuple(groups)
 
-    if "dry_run" in top:
-        out["dry_run"] = chk.typed(top["dry_run"], ("dry_run",), "bool")
-    if "min_cap_change" in top:
-        out["min_cap_change"] = _positive(chk, top["min_cap_change"], ("min_cap_change",), "int")
     if "metrics" in top:
-        sec = chk.mapping(top["metrics"], ("metrics",), ("listen",))
-        if "listen" in sec and chk.typed(sec["listen"], ("metrics", "listen"), "str") is not None:
-            listen = sec["listen"]
-            if listen and not _valid_listen(listen):
-                chk.err(("metrics", "listen"), f'must be HOST:PORT or "", got {listen!r}')
-            out["metrics"] = MetricsConfig(listen)
-    if "on_exit" in top:
-        out["on_exit"] = chk.choice(top["on_exit"], ("on_exit",), ON_EXIT)
-    if "log_level" in top:
-        out["log_level"] = chk.choice(top["log_level"], ("log_level",), LOG_LEVELS)
+        sec = chk.mapping(top["metrics"], ("metrics",), field_names(MetricsConfig))
+        vals = chk.declared(MetricsConfig, sec, ("metrics",))
+        listen = vals.get("listen")
+        if listen and not _valid_listen(listen):
+            chk.err(("metrics", "listen"), f'must be HOST:PORT or "", got {listen!r}')
+        out["metrics"] = MetricsConfig(**vals)
 
+    config = Config(**{k: v for k, v in out.items() if v is not None})
+    validate = backends.get(config.backend).validate
+    if validate is not None:
+        validate(chk, config)
     if chk.problems:
         raise ConfigError(chk.problems)
-    return Config(**{k: v for k, v in out.items() if v is not None})
+    return config
 
 
-# Changing these needs a restart; a reload keeps the running values.
-RESTART_KEYS = ("backend", "xen", "fake", "sample_period", "interval", "metrics")
+def _keep_restart_keys(running: Any, new: Any, prefix: str) -> tuple[Any, list[str]]:
+    """`new` with every field declared restart=True back at its running value, nested
+    dataclasses (metrics:) included; and the dotted names of those that differed."""
+    kept: dict[str, Any] = {}
+    changed: list[str] = []
+    for f in fields(new):
+        was, now = getattr(running, f.name), getattr(new, f.name)
+        if was == now:
+            continue
+        if declaration(f)["restart"]:
+            kept[f.name] = was
+            changed.append(prefix + f.name)
+        elif is_dataclass(now) and type(was) is type(now):
+            value, inner = _keep_restart_keys(was, now, f"{prefix}{f.name}.")
+            if inner:
+                kept[f.name] = value
+                changed += inner
+    return (replace(new, **kept) if kept else new), changed
 
 
 def apply_reload(running: Config, new: Config) -> tuple[Config, tuple[str, ...]]:
-    """The config a SIGHUP reload runs with: `new`, except the restart-only keys, which keep
-    their running values. Also returns the dotted names of the restart-only keys that
-    changed (the caller warns about each)."""
-    kept = {k: getattr(running, k) for k in RESTART_KEYS if getattr(new, k) != getattr(running, k)}
-    return replace(new, **kept), tuple(kept)
+    """The config a SIGHUP reload runs with: `new`, except the restart-only keys (declared
+    restart=True: top-level ones and every backend section's), which keep their running
+    values. Also returns the dotted names of those that changed (the caller warns)."""
+    config, changed = _keep_restart_keys(running, new, "")
+    sections = {}
+    for name in config.sections:
+        sections[name], inner = _keep_restart_keys(
+            running.section(name), new.section(name), f"{name}."
+        )
+        changed += inner
+    return replace(config, sections=sections), tuple(changed)
 
 
 def _valid_listen(listen: str) -> bool:

@@ -13,9 +13,9 @@ import signal
 import sys
 import threading
 
-from viresad import __version__
+from viresad import __version__, backends
 from viresad.backends.base import Backend
-from viresad.clock import Clock, RealClock, ScaledClock
+from viresad.clock import Clock
 from viresad.config import Config, ConfigError, load
 from viresad.loop import ControlLoop
 from viresad.metrics import Metrics, Snapshot, serve
@@ -49,22 +49,8 @@ def setup_logging(level: str) -> None:
 
 
 def make_backend(config: Config) -> tuple[Backend, Clock]:
-    if config.backend == "xen":
-        from viresad.backends.xen import XenBackend
-
-        backend = XenBackend(
-            config.xen.xl, config.xen.xentop, sample_period_s=int(config.sample_period),
-            timeout_s=config.xen.timeout_s,
-        )  # fmt: skip
-        return backend, RealClock()
-    if config.backend == "cgroup":
-        from viresad.backends.cgroup import CgroupBackend
-
-        return CgroupBackend(config.cgroup, sample_period_s=config.sample_period), RealClock()
-    from viresad.backends.fake import FakeBackend
-
-    clock: Clock = RealClock() if config.fake.speedup == 1 else ScaledClock(config.fake.speedup)
-    return FakeBackend(config.fake, clock, sample_period_s=config.sample_period), clock
+    """The selected backend, made by its registered factory, and the clock it runs on."""
+    return backends.get(config.backend).create(config)
 
 
 def run_daemon(config: Config, config_path: str) -> int:
@@ -89,6 +75,8 @@ def run_daemon(config: Config, config_path: str) -> int:
 
     metrics = Metrics()
     backend, clock = make_backend(config)
+    for collector in backend.collectors():
+        metrics.add_collector(collector)
     server = None
     address = config.metrics.address
     try:
@@ -99,9 +87,13 @@ def run_daemon(config: Config, config_path: str) -> int:
         loop.start()
         log.info(
             "viresad %s started: backend %s, %s every %gs, control every %gs%s",
-            __version__, config.backend, config.controller.filter, config.sample_period,
-            config.interval, " (dry run: no cap is written)" if config.dry_run else "",
-        )  # fmt: skip
+            __version__,
+            config.backend,
+            config.controller.filter,
+            config.sample_period,
+            config.interval,
+            " (dry run: no cap is written)" if config.dry_run else "",
+        )
         notifier.ready(f"controlling with {config.backend}")
 
         def on_interval(snap: Snapshot) -> None:

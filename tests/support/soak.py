@@ -13,9 +13,9 @@ from dataclasses import dataclass, field
 import psutil
 
 from viresad.backends.base import DomainRef
-from viresad.backends.fake import FakeBackend
+from viresad.backends.fake import DemandConfig, FakeBackend, FakeConfig, FakeDomainConfig
 from viresad.clock import ManualClock
-from viresad.config import Config, DemandConfig, FakeConfig, FakeDomainConfig, build
+from viresad.config import Config, build
 from viresad.loop import ControlLoop
 from viresad.metrics import Metrics
 
@@ -72,7 +72,7 @@ def run_soak(
          "groups": {"app": {"domains": names[6:8], "filter": "kalman"}}},
         "soak",
     )  # fmt: skip
-    config = Config(**{**vars(config), "fake": fake})
+    config = config.with_sections(fake=fake)
     clock = ManualClock()
     backend = FakeBackend(fake, clock, sample_period_s=config.sample_period)
     report = SoakReport()

@@ -11,11 +11,13 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+from prometheus_client import CollectorRegistry, generate_latest
+from support.paths import DATA
 
-from viresad.backends.base import Backend, BackendError, DomainRef
+from viresad.backends.base import Backend, BackendError, DomainRef, Throttling
 from viresad.backends.cgroup import (
     CgroupBackend,
-    Throttling,
+    CgroupConfig,
     create_groups,
     detect_layout,
     managed_groups,
@@ -23,7 +25,6 @@ from viresad.backends.cgroup import (
     parse_cpu_list,
     remove_groups,
 )
-from viresad.config import CgroupConfig
 
 NCPU = os.cpu_count() or 1
 
@@ -252,9 +253,36 @@ def test_throttling_parsed(tree: Tree) -> None:
     clock.t += 1
     poll = backend.poll()
     web = poll.domains[0].ref
-    got = backend.throttling()
+    got = dict(poll.throttling)
     assert got[web] == Throttling(40, 31, pytest.approx(2.5), clock.t)
     assert got[poll.domains[1].ref].nr_throttled == 0
+
+
+GOLDEN = DATA / "metrics-cgroup.golden"
+
+
+def render(backend: CgroupBackend) -> str:
+    registry = CollectorRegistry(auto_describe=True)
+    for collector in backend.collectors():
+        registry.register(collector)
+    return generate_latest(registry).decode()
+
+
+def test_throttling_series_match_golden_file(tree: Tree) -> None:
+    """The backend's own /metrics series: the counters of the last poll, current domains."""
+    backend, clock = make(tree, *DOMS, ("gone", "machine.slice/gone"))
+    assert render(backend) == ""  # nothing read yet
+    tree.add("machine.slice/gone", usage_ns=0)
+    backend.start()
+    tree.usage("machine.slice/web", 1_250_000_000, periods=40, throttled=31, t_ns=2_500_000_000)
+    tree.usage("machine.slice/db", 0, periods=7, throttled=0, t_ns=0)
+    tree.remove("machine.slice/gone")  # vanished: no series
+    clock.t += 1
+    backend.poll()
+    text = render(backend)
+    if os.environ.get("VIRESAD_UPDATE_GOLDEN"):
+        GOLDEN.write_text(text)
+    assert text == GOLDEN.read_text()
 
 
 def test_read_errors_are_recorded_not_raised(tree: Tree) -> None:
@@ -527,13 +555,13 @@ def test_real_cgroup_cap_is_enforced(real_group: CgroupConfig) -> None:
         backend.set_cap(info.ref, 25)
         assert backend.read_caps() == {info.ref: 25}
         time.sleep(0.3)  # let the quota bite
-        backend.poll()  # baseline after the transition
-        before = backend.throttling().get(info.ref)
+        before = dict(backend.poll().throttling).get(info.ref)  # baseline after the transition
         samples: list[float] = []
         for _ in range(6):
             time.sleep(0.5)
-            samples.extend(pct for f in backend.poll().frames for _, pct in f.usage_pct)
-        after = backend.throttling()[info.ref]
+            poll = backend.poll()
+            samples.extend(pct for f in poll.frames for _, pct in f.usage_pct)
+        after = dict(poll.throttling)[info.ref]
         mean = sum(samples) / len(samples)
         assert len(samples) == 6
         assert 17.0 <= mean <= 33.0, samples
@@ -586,19 +614,23 @@ def test_real_cgroup_under_the_control_loop(real_group: CgroupConfig) -> None:
     try:
         move_pid(real_group, "busy", child.pid)
         config = Config(
-            backend="cgroup", cgroup=real_group, sample_period=1.0, interval=1.0,
+            backend="cgroup",
+            sections={"cgroup": real_group},
+            sample_period=1.0,
+            interval=1.0,
             controller=FilterParams(filter="last"),
-        )  # fmt: skip
+        )
         backend = CgroupBackend(real_group, sample_period_s=1.0)
         loop = ControlLoop(config, backend, RealClock(), Metrics(process=False))
         loop.start()
         snaps = []
         loop.run(threading.Event(), snaps.append, max_intervals=5)
+        throttling = dict(backend.poll().throttling)
         backend.close()
         last = snaps[-1].domains[0]
         assert 5 <= last.usage_pct <= 40, last  # a 30 % duty cycle (less on a busy machine)
         assert abs(last.cap_pct - max(20.0, last.usage_pct / 0.8)) <= 1.0, last
-        assert last.throttling is not None and last.throttling[0] > 0
+        assert next(iter(throttling.values())).nr_periods > 0
     finally:
         child.kill()
         child.wait()

@@ -57,8 +57,10 @@ def test_shipped_configs_are_valid():
     for name in ("host.yaml", "demo.yaml"):
         proc = subprocess.run(
             [sys.executable, "-m", "viresad", "--config", str(REPO / "config" / name), "--check"],
-            capture_output=True, text=True, timeout=60,
-        )  # fmt: skip
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
         assert proc.returncode == 0, proc.stderr
 
 
@@ -85,7 +87,7 @@ def test_values_and_overrides(tmp_path):
         ("cgroup:\n  domains: {web: /abs}\n", "below the root"),
         ("cgroup:\n  domains: {web: a/../..}\n", "below the root"),
         ("cgroup:\n  domains: {web: a/b, db: a/b/}\n", "already another domain's"),
-        ("cgroup:\n  period_us: 10\n", "CFS range"),
+        ("cgroup:\n  period_us: 10\n", "period_us: must be an integer in [1000, "),
         ("cgroup:\n  root: sys/fs\n", "absolute path"),
     ],
 )

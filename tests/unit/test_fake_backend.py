@@ -12,12 +12,14 @@ from viresad.backends.base import BackendError, DomainRef, Frame
 from viresad.backends.fake import (
     DOM0_REF,
     DOM0_USAGE_PCT,
+    DemandConfig,
     FakeBackend,
+    FakeConfig,
+    FakeDomainConfig,
     response_time_s,
     wl_clients,
 )
 from viresad.clock import ManualClock
-from viresad.config import DemandConfig, FakeConfig, FakeDomainConfig
 
 
 def dom(name: str, model: str = "constant", noise: float = 0.0, **kw) -> FakeDomainConfig:
@@ -100,8 +102,11 @@ def test_first_period_after_start_is_discarded():
     frames = backend.poll().frames
     assert [f.time_s for f in frames] == [1002.0, 1003.0]
     f = frames[0]
-    assert f.usage_pct == ((DOM0_REF, DOM0_USAGE_PCT), (DomainRef("a", 1), 30.0),
-                           (DomainRef("b", 2), 10.0))  # fmt: skip
+    assert f.usage_pct == (
+        (DOM0_REF, DOM0_USAGE_PCT),
+        (DomainRef("a", 1), 30.0),
+        (DomainRef("b", 2), 10.0),
+    )
     assert [ref for ref, _ in f.response_time_s] == [DomainRef("a", 1), DomainRef("b", 2)]
     clock.advance(0.5)  # completes the period [1003, 1004)
     assert [f.time_s for f in backend.poll().frames] == [1004.0]
@@ -213,8 +218,12 @@ def test_wl1_schedule_levels():
     assert by_mid[124.5] == pytest.approx(60.0) and by_mid[125.5] == pytest.approx(35.0)
     assert by_mid[300.5] == pytest.approx(60.0)  # repeats every 250 s
     assert list(wl_clients(np.array([10.0, 60.0, 130.0, 160.0, 230.0]), 700, 500)) == [
-        700, 1200, 700, 1200, 700
-    ]  # fmt: skip
+        700,
+        1200,
+        700,
+        1200,
+        700,
+    ]
 
 
 def test_wl2_same_schedule_burstier():

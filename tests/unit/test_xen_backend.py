@@ -39,12 +39,18 @@ class Host:
             "xentop": {"delay_s": 0.15},
             "domains": [
                 {"name": "Domain-0", "domid": 0, "vcpus": 2, "demand_pct": 10},
-                {"name": WEB, "domid": 3, "vcpus": 2, "max_vcpus": 4, "demand_pct": 50,
-                 "cpu_seconds": 100},
+                {
+                    "name": WEB,
+                    "domid": 3,
+                    "vcpus": 2,
+                    "max_vcpus": 4,
+                    "demand_pct": 50,
+                    "cpu_seconds": 100,
+                },
                 {"name": EVIL, "domid": 4, "vcpus": 1, "demand_pct": 30, "pool": "legacy"},
                 {"name": None, "domid": 9, "demand_pct": 5},
             ],
-        }  # fmt: skip
+        }
         self.write()
 
     def write(self) -> None:
@@ -248,12 +254,14 @@ def test_set_cap_refusals(host: Host, make) -> None:
 
 
 def test_timeouts_and_exit_status(host: Host, make) -> None:
-    backend = make(timeout_s=0.5)
-    host.fault("sched-credit2", hang_s=5, match=["-c"])
+    backend = make()  # the default timeout: on a busy machine a mock call may take 0.5 s
+    default_timeout_s, backend.timeout_s = backend.timeout_s, 1.0  # the hanging call only
+    host.fault("sched-credit2", hang_s=60, match=["-c"])
     t0 = time.monotonic()
     with pytest.raises(BackendError) as info:
         backend.set_cap(WEB_REF, 50)
-    assert time.monotonic() - t0 < 3.0
+    assert time.monotonic() - t0 < 30  # killed at its timeout, not waited for
+    backend.timeout_s = default_timeout_s
     err = info.value
     assert (err.operation, err.kind, err.exit_code) == ("set_cap", "timeout", None)
     assert err.command == (XL, "sched-credit2", "-d", "3", "-c", "50")

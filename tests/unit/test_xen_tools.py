@@ -24,7 +24,6 @@ from viresad.backends.xen_tools import (
     XlDomain,
     parse_cpupool_list,
     parse_sched_list,
-    parse_xl_info_scheduler,
     parse_xl_list,
     wrong_scheduler_error,
 )
@@ -99,12 +98,6 @@ def test_capture_xl_list_numa_columns_are_refused(cap: str, sched: str) -> None:
     with pytest.raises(XenParseError) as info:
         parse_xl_list(text)
     assert info.value.line_no == 1
-
-
-@pytest.mark.parametrize(("cap", "sched"), HOSTS)
-def test_capture_xl_info_scheduler(cap: str, sched: str) -> None:
-    text, _ = capture(cap, 'xl info | grep -E "xen_version|xen_scheduler|nr_cpus|xen_commandline"')
-    assert parse_xl_info_scheduler(text) == sched
 
 
 @pytest.mark.parametrize(("cap", "sched"), HOSTS)
@@ -357,8 +350,6 @@ def test_sched_and_cpupool_malformed() -> None:
         parse_cpupool_list("")
     with pytest.raises(XenParseError):
         parse_cpupool_list(fixture("cpupool-list.txt") + "Pool-9  x credit y 1\n")
-    with pytest.raises(XenParseError):
-        parse_xl_info_scheduler("xen_version : 4.17\n")
     assert not wrong_scheduler_error("")
 
 
@@ -414,7 +405,7 @@ def test_roundtrip_arbitrary_names(names: list[str]) -> None:
 @given(lines=st.lists(st.text(max_size=300), max_size=20))
 def test_parsers_never_raise_anything_else(lines: list[str]) -> None:
     text = "\n".join(lines)
-    for parse in (parse_xl_list, parse_cpupool_list, parse_sched_list, parse_xl_info_scheduler):
+    for parse in (parse_xl_list, parse_cpupool_list, parse_sched_list):
         with contextlib.suppress(XenParseError):
             parse(text)
     parser = XentopParser()
@@ -435,12 +426,27 @@ def _host_state(sched: str, path: Path) -> dict:
         "total_mem_mib": 2047.5,
         "calls_log": str(path) + ".calls",
         "domains": [
-            {"name": "Domain-0", "domid": 0, "mem": 1024, "vcpus": 2, "cpu_seconds": 43,
-             "maxmem_mib": 1024, "state": "running", "demand_pct": 10},
-            {"name": "guest1", "domid": 1, "mem": 128, "vcpus": 1, "cpu_seconds": 15,
-             "state": "idle", "demand_pct": 27},
+            {
+                "name": "Domain-0",
+                "domid": 0,
+                "mem": 1024,
+                "vcpus": 2,
+                "cpu_seconds": 43,
+                "maxmem_mib": 1024,
+                "state": "running",
+                "demand_pct": 10,
+            },
+            {
+                "name": "guest1",
+                "domid": 1,
+                "mem": 128,
+                "vcpus": 1,
+                "cpu_seconds": 15,
+                "state": "idle",
+                "demand_pct": 27,
+            },
         ],
-    }  # fmt: skip
+    }
     mockxen.write_state(str(path), state)
     return state
 

@@ -8,7 +8,10 @@ sees the filters. Units: usage and caps are percent of ONE physical CPU
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
+
+if TYPE_CHECKING:
+    from prometheus_client.registry import Collector
 
 
 @dataclass(frozen=True, order=True)
@@ -103,6 +106,9 @@ class Backend(Protocol):
 
     def remove_cap(self, domain: DomainRef) -> None:
         """Remove a domain's cap (Xen cap 0). Only for on_exit: restore/uncap."""
+
+    def collectors(self) -> tuple[Collector, ...]:
+        """The backend's own /metrics series (the daemon registers them); often none."""
 
     def close(self) -> None:
         """Stop children and release resources; safe to call twice."""

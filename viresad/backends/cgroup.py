@@ -33,18 +33,22 @@ only written for the ref of the instance seen by the last poll (else kind "ident
 write goes through a descriptor of the group directory whose inode was checked, so a group
 re-created under our feet is never written.
 
-Throttling: `throttling()` returns the CFS bandwidth counters of `cpu.stat` read by the last
-poll, per current domain: `Throttling(nr_periods, nr_throttled, throttled_s, time_s)`, all
-cumulative since the group was created (v1 `throttled_time` ns, v2 `throttled_usec`); a
-metrics collector exports them as counters (a new domid means they restarted from 0). v2
-groups without the cpu controller enabled have none.
+Throttling: each poll reads the CFS bandwidth counters of `cpu.stat` and reports them in
+`Poll.throttling`, per current domain: `Throttling(nr_periods, nr_throttled, throttled_s,
+time_s)`, all cumulative since the group was created (v1 `throttled_time` ns, v2
+`throttled_usec`). The backend's collector (`collectors()`) exports the latest as the
+counters viresad_domain_cfs_periods, _cfs_throttled_periods and _cfs_throttled_seconds,
+label domain (a new domid means they restarted from 0). v2 groups without the cpu
+controller enabled have none.
 
 Errors: every file error becomes a `BackendError` (kinds: not_found, permission, read,
 write, parse, identity, unsupported); during sampling they are recorded for
 `drain_errors()`, never raised. All I/O is plain file reads and writes (no subprocess). The
 root group is never a domain: paths that name it are refused at construction.
 
-Testbed helpers: `create_groups`, `remove_groups`, `managed_groups` and `move_pid`.
+Configuration: `CgroupConfig`, the `cgroup:` section (registered as backend "cgroup" at
+the end of this module). Testbed helpers: `create_groups`, `remove_groups`,
+`managed_groups` and `move_pid`.
 """
 
 from __future__ import annotations
@@ -59,14 +63,22 @@ import time
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
+from typing import Any
 
-from viresad.config import CgroupConfig
+from prometheus_client.core import CounterMetricFamily
+from prometheus_client.registry import Collector
 
-from .base import BackendError, DomainInfo, DomainRef, Frame, Poll
+from viresad.backends import BackendSpec, register
+from viresad.clock import Clock, RealClock
+from viresad.config import Check, Config, Path_, declared_problems, field_names
+from viresad.declare import setting
+
+from .base import BackendError, DomainInfo, DomainRef, Frame, Poll, Throttling
 
 __all__ = [
     "MIN_QUOTA_US",
     "CgroupBackend",
+    "CgroupConfig",
     "CgroupLayout",
     "Throttling",
     "create_groups",
@@ -84,6 +96,55 @@ _DENIED = frozenset({errno.EACCES, errno.EPERM, errno.EROFS})
 
 
 @dataclass(frozen=True)
+class CgroupConfig:
+    """`backend: cgroup`: each configured cgroup is a domain (KVM guests under
+    machine.slice, containers); every key needs a restart."""
+
+    root: str = setting(
+        "/sys/fs/cgroup", "Where cgroups are mounted; v1 or v2 is detected there.", restart=True
+    )
+    period_us: int = setting(
+        100_000,
+        "CFS period written with a quota (the kernel's range).",
+        unit="us",
+        minimum=1000,
+        maximum=1_000_000,
+        restart=True,
+    )
+    domains: tuple[tuple[str, str], ...] = setting(
+        (), "Domain name -> cgroup path below the root (a mapping in the YAML).", restart=True
+    )
+
+
+def _path_problem(rel: object) -> str | None:
+    """Why `rel` is not a group path below a controller mount (the root group, outside)."""
+    path = PurePosixPath(rel) if isinstance(rel, str) else None
+    if path is None or path.is_absolute() or ".." in path.parts or not path.parts:
+        return f"must be a cgroup path below the root, got {rel!r}"
+    return None
+
+
+def config_problems(section: CgroupConfig) -> list[tuple[Path_, str]]:
+    """Every rule of a `cgroup:` section, as (key path, message)."""
+    out = declared_problems(section)
+    if isinstance(section.root, str) and not os.path.isabs(section.root):
+        out.append((("root",), f"must be an absolute path, got {section.root!r}"))
+    owner: dict[PurePosixPath, str] = {}
+    for name, rel in section.domains:
+        where = ("domains", str(name))
+        problem = _path_problem(rel)
+        if problem is None and name in owner.values():
+            problem = "is configured twice"
+        if problem is None and PurePosixPath(rel) in owner:
+            problem = f"cgroup {rel!r} is already another domain's"
+        if problem is None:
+            owner[PurePosixPath(rel)] = name
+        else:
+            out.append((where, problem))
+    return out
+
+
+@dataclass(frozen=True)
 class CgroupLayout:
     """Where the controllers are: v2 has one directory for all three."""
 
@@ -96,16 +157,6 @@ class CgroupLayout:
     def mounts(self) -> tuple[Path, ...]:
         """The distinct hierarchies a group lives in (two for split v1, else one)."""
         return (self.cpu,) if self.cpu == self.cpuacct else (self.cpu, self.cpuacct)
-
-
-@dataclass(frozen=True)
-class Throttling:
-    """CFS bandwidth counters of one group, cumulative since the group was created."""
-
-    nr_periods: int  # enforcement periods that elapsed with runnable tasks
-    nr_throttled: int  # of those, periods in which the group was throttled
-    throttled_s: float  # total time its tasks spent throttled
-    time_s: float  # backend clock when read
 
 
 @dataclass
@@ -139,12 +190,10 @@ def _error(operation: str, exc: OSError, default: str, what: str) -> BackendErro
 
 def _relative(rel: str) -> PurePosixPath:
     """A group path relative to a controller mount; never the root group, never outside."""
-    if not isinstance(rel, str):
-        raise ValueError(f"cgroup path must be a string, got {rel!r}")
-    path = PurePosixPath(rel)
-    if path.is_absolute() or ".." in path.parts or not path.parts:
-        raise ValueError(f"cgroup path must name a group below the root, got {rel!r}")
-    return path
+    problem = _path_problem(rel)
+    if problem is not None:
+        raise ValueError(problem)
+    return PurePosixPath(rel)
 
 
 def _read(path: Path | str, dir_fd: int | None = None) -> str:
@@ -245,19 +294,11 @@ class CgroupBackend:
     ) -> None:
         if isinstance(sample_period_s, bool) or not sample_period_s > 0:
             raise ValueError(f"sample_period_s must be > 0, got {sample_period_s!r}")
-        period = config.period_us
-        if isinstance(period, bool) or not isinstance(period, int):
-            raise ValueError(f"period_us must be an int, got {period!r}")
-        if not 1000 <= period <= 1_000_000:
-            raise ValueError(f"period_us must be an int in [1000, 1000000], got {period!r}")
-        groups: list[_Group] = []
-        for name, rel in config.domains:
-            path = _relative(rel)
-            if any(g.name == name for g in groups):
-                raise ValueError(f"domain {name!r} is configured twice")
-            if any(g.rel == path for g in groups):
-                raise ValueError(f"cgroup {rel!r} is configured for two domains")
-            groups.append(_Group(name, path))
+        problems = config_problems(config)
+        if problems:
+            key, message = problems[0]
+            raise ValueError(f"cgroup.{'.'.join(key)}: {message}")
+        groups = [_Group(name, PurePosixPath(rel)) for name, rel in config.domains]
         self.config = config
         self.sample_period_s = float(sample_period_s)
         self._clock = clock
@@ -269,6 +310,7 @@ class CgroupBackend:
         self._errors: collections.deque[BackendError] = collections.deque(maxlen=_MAX_ERRORS)
         self._started = False
         self._closed = False
+        self._collectors = (_ThrottlingCollector(self),)
 
     # ------------------------------------------------------------------ public API
 
@@ -305,16 +347,20 @@ class CgroupBackend:
                 if pct is not None:
                     usage.append((g.ref, pct))
             frames = (Frame(time_s=now, usage_pct=tuple(usage)),) if usage else ()
-            return Poll(domains=tuple(infos), frames=frames)
+            return Poll(domains=tuple(infos), frames=frames, throttling=self._throttling())
 
-    def throttling(self) -> dict[DomainRef, Throttling]:
-        """CFS throttling counters read by the last poll, per current domain (cumulative)."""
+    def _throttling(self) -> tuple[tuple[DomainRef, Throttling], ...]:
+        """The CFS counters read by the last poll, per current domain (cumulative)."""
         with self._lock:
-            return {
-                g.ref: g.throttling
+            return tuple(
+                (g.ref, g.throttling)
                 for g in self._groups
                 if g.ref is not None and not g.missing and g.throttling is not None
-            }
+            )
+
+    def collectors(self) -> tuple[Collector, ...]:
+        """The CFS throttling counters of the current domains, for /metrics."""
+        return self._collectors
 
     def read_caps(self) -> dict[DomainRef, int]:
         """Caps of the domains seen by the last poll; a group whose files cannot be read is
@@ -592,6 +638,39 @@ class CgroupBackend:
         return _group_cpus(self._layout, g.rel)
 
 
+class _ThrottlingCollector(Collector):
+    """viresad_domain_cfs_*: the counters the backend's last poll read (the scrape reads
+    no file)."""
+
+    def __init__(self, backend: CgroupBackend) -> None:
+        self._backend = backend
+
+    def collect(self) -> Iterator[CounterMetricFamily]:
+        families = (
+            CounterMetricFamily(
+                "viresad_domain_cfs_periods",
+                "CFS enforcement periods (cgroup backend).",
+                labels=["domain"],
+            ),
+            CounterMetricFamily(
+                "viresad_domain_cfs_throttled_periods",
+                "CFS periods in which the domain was throttled (cgroup backend).",
+                labels=["domain"],
+            ),
+            CounterMetricFamily(
+                "viresad_domain_cfs_throttled_seconds",
+                "Time the domain's tasks spent throttled (cgroup backend).",
+                labels=["domain"],
+            ),
+        )
+        for ref, t in self._backend._throttling():
+            for family, value in zip(
+                families, (t.nr_periods, t.nr_throttled, t.throttled_s), strict=True
+            ):
+                family.add_metric([ref.name], value)
+        yield from (f for f in families if f.samples)
+
+
 def _group_cpus(layout: CgroupLayout, rel: PurePosixPath) -> int:
     fallback = max(1, os.cpu_count() or 1)
     if layout.cpuset is None:
@@ -790,3 +869,49 @@ def _rmdir(directory: Path, operation: str) -> None:
                 time.sleep(0.02)
                 continue
             raise _error(operation, exc, "write", f"cannot rmdir {directory}") from None
+
+
+# --- registration --------------------------------------------------------------------------
+
+
+def _parse_domains(chk: Check, raw: Any, path: Path_) -> tuple[tuple[str, str], ...]:
+    doms = chk.mapping(raw, path, tuple(raw) if isinstance(raw, dict) else ())
+    return tuple(
+        (name, rel)
+        for name, rel in doms.items()
+        if chk.typed(rel, (*path, name), "str") is not None
+    )
+
+
+def _parse(chk: Check, raw: Any, path: Path_) -> CgroupConfig:
+    sec = chk.mapping(raw, path, field_names(CgroupConfig))
+    values = chk.declared(CgroupConfig, sec, path)
+    if "domains" in sec:
+        values["domains"] = _parse_domains(chk, sec["domains"], (*path, "domains"))
+    section = CgroupConfig(**values)
+    chk.report(path, config_problems(section))
+    return section
+
+
+def _create(config: Config) -> tuple[CgroupBackend, Clock]:
+    section: CgroupConfig = config.section("cgroup")
+    return CgroupBackend(section, sample_period_s=config.sample_period), RealClock()
+
+
+def _check(config: Config) -> list[str]:
+    """The controllers are mounted at the root; the groups exist (else they are picked up
+    when created)."""
+    section: CgroupConfig = config.section("cgroup")
+    try:
+        layout = detect_layout(section.root, "check")
+    except BackendError as exc:
+        return [f"{config.source}: cgroup.root: {exc.message}"]
+    return [
+        f"{config.source}: cgroup.domains.{name}: no group {mount / rel} (yet)"
+        for name, rel in section.domains
+        for mount in layout.mounts
+        if not (mount / rel).is_dir()
+    ]
+
+
+register(BackendSpec("cgroup", CgroupConfig, parse=_parse, create=_create, check=_check))

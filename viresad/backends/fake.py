@@ -45,10 +45,14 @@ the larger level, sine: pct, trace: its time-weighted mean, wl1/wl2: the schedul
 average, at least 1 %): older requests time out and their work is dropped (counted in
 `DomainStats.dropped_pct_s`). So demand = served + backlog + dropped, always.
 
-Response time: the authors' own simulation plant (paper-notes.md, "Their simulation
+Response time: the authors' own simulation plant (docs/paper-notes.md, "Their simulation
 plant"), with the backlog counted as offered load: g = (demand + backlog) / limit, and
 mRT = exp(gamma (g - f)) if g < 0.8 else 1 + gamma (g - f), f = 0.8, gamma = 10 s
 (continuous at g = 0.8, where mRT = 1 s; the paper's SLO is mRT < 0.5 s, i.e. g < 0.73).
+
+Configuration: `FakeConfig` is the `fake:` section, registered as backend "fake" at the end
+of this module; `config_problems` holds its rules, for the YAML and for a FakeConfig built
+in code alike.
 
 Cost: state lives in numpy arrays over domains; a poll costs a few dozen vector
 operations per elapsed sample period plus building the frames.
@@ -60,28 +64,37 @@ import gc
 import hashlib
 import math
 import numbers
+import os
 import threading
 from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
+from prometheus_client.registry import Collector
 
+from viresad.backends import BackendSpec, register
 from viresad.backends.base import BackendError, DomainInfo, DomainRef, Frame, Poll
-from viresad.clock import Clock
-from viresad.config import DEMAND_MODELS, FakeConfig, FakeDomainConfig
+from viresad.clock import Clock, RealClock, ScaledClock
+from viresad.config import Check, Config, Path_, declared_problems, field_names
+from viresad.declare import setting
 from viresad.trace import Trace, read_trace
 from viresad.workloads import WL1, WORKLOADS
 
 __all__ = [
     "BACKLOG_BOUND_S",
+    "DEMAND_MODELS",
     "DOM0_REF",
     "DOM0_USAGE_PCT",
     "FAULT_OPERATIONS",
     "RT_F",
     "RT_GAMMA",
+    "DemandConfig",
     "DomainStats",
     "FakeBackend",
+    "FakeConfig",
+    "FakeDomainConfig",
     "response_time_s",
     "wl_clients",
 ]
@@ -100,6 +113,119 @@ MIN_MEAN_PCT = 1.0  # floor of the nominal mean demand used for the backlog boun
 NOISE_BLOCK = 256  # samples per counter-based random block
 FAULT_OPERATIONS = ("poll", "read_caps", "set_cap", "remove_cap")
 _EPS = 1e-9  # tolerance, in periods, when counting completed periods of a float clock
+# The per-domain arrays of FakeBackend, one row per domain in domid order.
+_STATE_ARRAYS = (
+    "_vcpus",
+    "_cap",
+    "_backlog",
+    "_first_valid",
+    "_lim_dirty",
+    "_lim_acc",
+    "_lim_since",
+    "_demand_sum",
+    "_served_sum",
+    "_dropped_sum",
+)
+
+# --- the `fake:` section -------------------------------------------------------------------
+
+DEMAND_MODELS = ("constant", "step", "sine", "trace", *WORKLOADS)
+# The keys each demand model reads (others are refused in the YAML).
+DEMAND_KEYS = {
+    "constant": ("pct",),
+    "step": ("pct", "step_pct", "at_s"),
+    "sine": ("pct", "amplitude_pct", "period_s"),
+    "trace": ("path", "trace_domain"),
+    **{name: ("clients", "step_clients", "pct_per_client") for name in WORKLOADS},
+}
+_PCT = "% of one pCPU"
+
+
+@dataclass(frozen=True)
+class DemandConfig:
+    """A simulated domain's CPU demand (the models: see the module docstring)."""
+
+    model: str = setting("constant", "Demand model.", choices=DEMAND_MODELS, restart=True)
+    pct: float = setting(
+        30.0,
+        "constant: the level; step: the level before at_s; sine: the mean.",
+        unit=_PCT,
+        minimum=0,
+        restart=True,
+    )
+    step_pct: float = setting(
+        60.0, "step: the level from at_s on.", unit=_PCT, minimum=0, restart=True
+    )
+    at_s: float = setting(60.0, "step: when the level changes.", unit="s", minimum=0, restart=True)
+    amplitude_pct: float = setting(20.0, "sine: the amplitude.", unit=_PCT, minimum=0, restart=True)
+    period_s: float = setting(
+        120.0, "sine: the period.", unit="s", minimum=0, min_open=True, restart=True
+    )
+    path: str = setting("", "trace: absolute path of a replay-format CSV trace.", restart=True)
+    trace_domain: str = setting(
+        "", 'trace: which domain of the file ("" = the first).', restart=True
+    )
+    clients: int = setting(WL1.base_clients, "wl1/wl2: the base client count.", restart=True)
+    step_clients: int = setting(
+        WL1.step_clients, "wl1/wl2: clients added during the steps.", restart=True
+    )
+    pct_per_client: float = setting(
+        0.05, "wl1/wl2: CPU demand of one client.", unit=_PCT, minimum=0, restart=True
+    )
+
+
+@dataclass(frozen=True)
+class FakeDomainConfig:
+    """One simulated guest (an entry of `fake.domains`, keyed by its name); like every key
+    of the section, each of its keys needs a restart."""
+
+    name: str = setting(help="The domain's name (its key under fake.domains).", restart=True)
+    vcpus: int = setting(1, "vCPUs: the cap limit is 100 x vcpus.", minimum=1, restart=True)
+    # A frozen dataclass: the factory makes an immutable default (ruff cannot tell).
+    demand: DemandConfig = setting(help="Its CPU demand.", factory=DemandConfig, restart=True)  # noqa: RUF009
+    noise_pct: float = setting(
+        2.0,
+        "Std-dev of the Gaussian noise added to each sample's demand.",
+        unit=_PCT,
+        minimum=0,
+        restart=True,
+    )
+    cap_pct: int = setting(
+        0,
+        "Cap found at start, at most 100 x vcpus (0 = uncapped).",
+        unit=_PCT,
+        minimum=0,
+        restart=True,
+    )
+    service_time_s: float = setting(
+        0.04,
+        "rt_model queue: one request's time on an idle domain.",
+        unit="s",
+        minimum=0,
+        min_open=True,
+        restart=True,
+    )
+
+
+@dataclass(frozen=True)
+class FakeConfig:
+    """`backend: fake`, the simulated host; every key needs a restart."""
+
+    speedup: float = setting(
+        1.0, "Virtual seconds per real second.", minimum=0, min_open=True, restart=True
+    )
+    seed: int = setting(1, "Seed of the simulation's random numbers.", restart=True)
+    rt_model: str = setting(
+        "queue",
+        "Response-time model: queue (processor sharing) or plant (the authors' simulation).",
+        choices=("queue", "plant"),
+        restart=True,
+    )
+    domains: tuple[FakeDomainConfig, ...] = setting(
+        (FakeDomainConfig("web", demand=DemandConfig(model="wl1")),),
+        "The simulated guests, by name (at least one).",
+        restart=True,
+    )
 
 
 @dataclass(frozen=True)
@@ -317,26 +443,52 @@ class _DemandTable:
         return out
 
 
-def _check_spec(spec: FakeDomainConfig) -> None:
+def _demand_problems(demand: DemandConfig) -> list[tuple[Path_, str]]:
+    out = declared_problems(demand)
+    if demand.model == "trace":
+        if not demand.path:
+            out.append((("path",), "a trace demand needs the path of a CSV trace"))
+        elif not os.path.isabs(demand.path):
+            out.append((("path",), f"must be an absolute path, got {demand.path!r}"))
+    return out
+
+
+def domain_problems(spec: FakeDomainConfig) -> list[tuple[Path_, str]]:
+    """Every rule of one simulated domain as (key path, message), `()` the domain itself:
+    the YAML parser reports them with their positions, the backend raises the first."""
     if not isinstance(spec, FakeDomainConfig):
-        raise ValueError(f"not a FakeDomainConfig: {spec!r}")
-    if not isinstance(spec.name, str) or not spec.name:
-        raise ValueError(f"domain name must be a non-empty string, got {spec.name!r}")
-    if spec.name == DOM0_NAME:
-        raise ValueError(f"{DOM0_NAME!r} is reserved")
-    if isinstance(spec.vcpus, bool) or not isinstance(spec.vcpus, int) or spec.vcpus < 1:
-        raise ValueError(f"{spec.name}: vcpus must be an int >= 1, got {spec.vcpus!r}")
-    if not (spec.noise_pct >= 0 and math.isfinite(spec.noise_pct)):
-        raise ValueError(f"{spec.name}: noise_pct must be >= 0, got {spec.noise_pct!r}")
-    if not _is_int(spec.cap_pct) or not 0 <= spec.cap_pct <= 100 * spec.vcpus:
-        raise ValueError(f"{spec.name}: cap_pct must be an int in [0, {100 * spec.vcpus}]")
-    d = spec.demand
-    if d.model not in DEMAND_MODELS:
-        raise ValueError(f"{spec.name}: unknown demand model {d.model!r}")
-    if d.model == "sine" and not d.period_s > 0:
-        raise ValueError(f"{spec.name}: sine period_s must be > 0")
-    if d.model == "trace" and not d.path:
-        raise ValueError(f"{spec.name}: a trace demand needs a path")
+        return [((), f"not a FakeDomainConfig: {spec!r}")]
+    out: list[tuple[Path_, str]] = []
+    if spec.name == "":
+        out.append(((), "a domain name must not be empty"))
+    elif spec.name == DOM0_NAME:
+        out.append(((), f"{DOM0_NAME!r} is reserved for the simulated host's own domain"))
+    declared = declared_problems(spec)
+    out += declared
+    typed = not {key for key, _ in declared} & {("vcpus",), ("cap_pct",)}
+    if typed and spec.cap_pct > 100 * spec.vcpus:
+        out.append((("cap_pct",), "must be in [0, 100 x vcpus]"))
+    out += [(("demand", *key), message) for key, message in _demand_problems(spec.demand)]
+    return out
+
+
+def config_problems(config: FakeConfig) -> list[tuple[Path_, str]]:
+    """Every rule of a `fake:` section, as (key path, message)."""
+    out = declared_problems(config)
+    seen: set[str] = set()
+    for spec in config.domains:
+        name = str(getattr(spec, "name", spec))
+        if name in seen:
+            out.append((("domains", name), "is listed twice"))
+        seen.add(name)
+        out += [(("domains", name, *key), message) for key, message in domain_problems(spec)]
+    return out
+
+
+def _raise_first(problems: list[tuple[Path_, str]], where: Path_) -> None:
+    if problems:
+        key, message = problems[0]
+        raise ValueError(f"{'.'.join((*where, *key))}: {message}")
 
 
 def _is_int(value: object) -> bool:
@@ -362,8 +514,7 @@ class FakeBackend:
         sp = float(sample_period_s)
         if not (sp > 0 and math.isfinite(sp)):
             raise ValueError(f"sample_period_s must be > 0, got {sample_period_s!r}")
-        if not _is_int(config.seed):
-            raise ValueError(f"seed must be an int, got {config.seed!r}")
+        _raise_first(config_problems(config), ("fake",))
         self.config = config
         self.clock = clock
         self.sample_period_s = sp
@@ -399,11 +550,7 @@ class FakeBackend:
         self._served_sum = np.zeros(0)
         self._dropped_sum = np.zeros(0)
         self._infos: tuple[DomainInfo, ...] = ()
-        names = [d.name for d in config.domains]
-        if len(set(names)) != len(names):
-            raise ValueError("duplicate domain names in FakeConfig.domains")
         for spec in config.domains:
-            _check_spec(spec)
             self._append(spec, spec.cap_pct)
         self._rebuild()
 
@@ -449,6 +596,10 @@ class FakeBackend:
             self._maybe_fail("set_cap")
             self._write_cap(i, int(cap_pct))
 
+    def collectors(self) -> tuple[Collector, ...]:
+        """No series of its own."""
+        return ()
+
     def drain_errors(self) -> list[BackendError]:
         """The simulation handles no errors of its own; injected faults are raised."""
         return []
@@ -480,7 +631,7 @@ class FakeBackend:
 
     def add_domain(self, spec: FakeDomainConfig) -> DomainRef:
         """Create a domain now (next domid); its first period is not reported."""
-        _check_spec(spec)
+        _raise_first(domain_problems(spec), ("fake", "domains", str(getattr(spec, "name", spec))))
         with self._lock:
             if spec.name in self._index:
                 raise ValueError(f"domain {spec.name!r} already exists")
@@ -676,10 +827,7 @@ class FakeBackend:
         return ref
 
     def _delete(self, i: int) -> None:
-        for attr in (
-            "_vcpus", "_cap", "_backlog", "_first_valid", "_lim_dirty", "_lim_acc",
-            "_lim_since", "_demand_sum", "_served_sum", "_dropped_sum",
-        ):  # fmt: skip
+        for attr in _STATE_ARRAYS:
             setattr(self, attr, np.delete(getattr(self, attr), i))
         del self._specs[i]
         del self._refs[i]
@@ -786,3 +934,49 @@ class FakeBackend:
                     response_time_s=times,
                 )
             )
+
+
+# --- registration --------------------------------------------------------------------------
+
+
+def _parse_demand(chk: Check, raw: Any, path: Path_) -> DemandConfig:
+    sec = chk.mapping(raw, path, tuple(raw) if isinstance(raw, dict) else ())
+    model = chk.choice(sec.get("model", "constant"), (*path, "model"), DEMAND_MODELS)
+    if model is None:
+        return DemandConfig()
+    sec = chk.mapping(sec, path, ("model", *DEMAND_KEYS[model]))
+    return DemandConfig(model=model, **chk.declared(DemandConfig, sec, path, skip=("model",)))
+
+
+def _parse_domains(chk: Check, raw: Any, path: Path_) -> tuple[FakeDomainConfig, ...]:
+    doms = chk.mapping(raw, path, tuple(raw) if isinstance(raw, dict) else ())
+    if isinstance(raw, dict) and not doms:
+        chk.err(path, "must list at least one simulated domain")
+    keys = tuple(k for k in field_names(FakeDomainConfig) if k != "name")
+    specs = []
+    for name, body in doms.items():
+        p = (*path, name)
+        sec = chk.mapping(body, p, keys)
+        demand = _parse_demand(chk, sec.get("demand"), (*p, "demand"))
+        values = chk.declared(FakeDomainConfig, sec, p)
+        specs.append(FakeDomainConfig(name, demand=demand, **values))
+    return tuple(specs)
+
+
+def _parse(chk: Check, raw: Any, path: Path_) -> FakeConfig:
+    sec = chk.mapping(raw, path, field_names(FakeConfig))
+    values = chk.declared(FakeConfig, sec, path)
+    if "domains" in sec:
+        values["domains"] = _parse_domains(chk, sec["domains"], (*path, "domains"))
+    config = FakeConfig(**values)
+    chk.report(path, config_problems(config))  # the rules beyond each key's declaration
+    return config
+
+
+def _create(config: Config) -> tuple[FakeBackend, Clock]:
+    section: FakeConfig = config.section("fake")
+    clock = RealClock() if section.speedup == 1 else ScaledClock(section.speedup)
+    return FakeBackend(section, clock, sample_period_s=config.sample_period), clock
+
+
+register(BackendSpec("fake", FakeConfig, parse=_parse, create=_create))

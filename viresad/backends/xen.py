@@ -22,6 +22,15 @@ import subprocess
 import threading
 import time
 from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+from prometheus_client.registry import Collector
+
+from viresad.backends import BackendSpec, register
+from viresad.clock import Clock, RealClock
+from viresad.config import Check, Config, Path_, declared_problems, field_names
+from viresad.declare import setting
 
 from .base import BackendError, DomainInfo, DomainRef, Frame, Poll
 from .xen_tools import (
@@ -36,10 +45,32 @@ from .xen_tools import (
     wrong_scheduler_error,
 )
 
-__all__ = ["XenBackend"]
+__all__ = ["XenBackend", "XenConfig"]
 
 _SCHED_COMMANDS = {"credit": "sched-credit", "credit2": "sched-credit2"}
 _MAX_ERRORS = 1000  # undrained internal errors kept (oldest dropped)
+_TOOLS = ("xl", "xentop")
+
+
+@dataclass(frozen=True)
+class XenConfig:
+    """`backend: xen`, a Xen Dom0; every key needs a restart."""
+
+    xl: str = setting("/usr/sbin/xl", "Absolute path of the xl tool.", restart=True)
+    xentop: str = setting("/usr/sbin/xentop", "Absolute path of the xentop tool.", restart=True)
+    timeout_s: float = setting(
+        5.0, "Time limit of one xl call.", unit="s", minimum=0, min_open=True, restart=True
+    )
+
+
+def config_problems(section: XenConfig) -> list[tuple[Path_, str]]:
+    """Every rule of a `xen:` section, as (key path, message)."""
+    out = declared_problems(section)
+    for tool in _TOOLS:
+        path = getattr(section, tool)
+        if isinstance(path, str) and not os.path.isabs(path):
+            out.append(((tool,), f"must be an absolute path, got {path!r}"))
+    return out
 
 
 def _text(data: str | bytes | None) -> str:
@@ -159,17 +190,16 @@ class XenBackend:
     def __init__(
         self, xl: str, xentop: str, sample_period_s: int = 1, timeout_s: float = 5.0
     ) -> None:
-        for label, path in (("xl", xl), ("xentop", xentop)):
-            if not isinstance(path, str) or not os.path.isabs(path):
-                raise ValueError(f"{label} must be an absolute path, got {path!r}")
+        problems = config_problems(XenConfig(xl, xentop, timeout_s))
+        if problems:
+            key, message = problems[0]
+            raise ValueError(f"{'.'.join(key)} {message}")
         if (
             isinstance(sample_period_s, bool)
             or not isinstance(sample_period_s, int)
             or sample_period_s < 1
         ):
             raise ValueError(f"sample_period_s must be an int >= 1, got {sample_period_s!r}")
-        if isinstance(timeout_s, bool) or not timeout_s > 0:
-            raise ValueError(f"timeout_s must be > 0, got {timeout_s!r}")
         self._xl = xl
         self._xentop = xentop
         self.sample_period_s = sample_period_s
@@ -325,6 +355,10 @@ class XenBackend:
             sampler, self._sampler = self._sampler, None
         if sampler is not None:
             sampler.stop()
+
+    def collectors(self) -> tuple[Collector, ...]:
+        """No series of its own."""
+        return ()
 
     def drain_errors(self) -> list[BackendError]:
         """Errors handled inside the backend (xentop restarts, bad rows, failed refreshes)."""
@@ -566,3 +600,44 @@ class XenBackend:
             if known.get(row.name) != row.vcpus:
                 known[row.name] = row.vcpus
                 self._infos = None
+
+
+# --- registration --------------------------------------------------------------------------
+
+
+def _parse(chk: Check, raw: Any, path: Path_) -> XenConfig:
+    sec = chk.mapping(raw, path, field_names(XenConfig))
+    section = XenConfig(**chk.declared(XenConfig, sec, path))
+    chk.report(path, config_problems(section))
+    return section
+
+
+def _validate(chk: Check, config: Config) -> None:
+    if config.sample_period != int(config.sample_period):
+        chk.err(("sample_period",), "must be whole seconds with the xen backend (xentop -d)")
+
+
+def _create(config: Config) -> tuple[XenBackend, Clock]:
+    section: XenConfig = config.section("xen")
+    backend = XenBackend(
+        section.xl,
+        section.xentop,
+        sample_period_s=int(config.sample_period),
+        timeout_s=section.timeout_s,
+    )
+    return backend, RealClock()
+
+
+def _check(config: Config) -> list[str]:
+    """The tools exist and may be run (a file checked off the Dom0 only warns)."""
+    section: XenConfig = config.section("xen")
+    return [
+        f"{config.source}: xen.{tool}: {path} is not an executable file"
+        for tool in _TOOLS
+        if not (os.path.isfile(path := getattr(section, tool)) and os.access(path, os.X_OK))
+    ]
+
+
+register(
+    BackendSpec("xen", XenConfig, parse=_parse, create=_create, validate=_validate, check=_check)
+)

@@ -1,7 +1,7 @@
 """Pure parsers for the text output of Xen's `xl` and `xentop` (no I/O).
 
-Formats are those of Xen 4.17 (tools/xl/xl_info.c, xl_sched.c, xl_cpupool.c,
-tools/xentop/xentop.c); see docs in the shared xen-tools.md. Two rules hold everywhere:
+Formats are those of the Xen 4.17 sources (tools/xl/xl_info.c, xl_sched.c, xl_cpupool.c,
+tools/xentop/xentop.c), summarised in docs/xen-tools.md. Two rules hold everywhere:
 
 * Names are free text (spaces, quotes, shell metacharacters, UTF-8) and are never
   truncated by `xl`, so every `xl` row is parsed from the right.
@@ -27,7 +27,6 @@ __all__ = [
     "XlDomain",
     "parse_cpupool_list",
     "parse_sched_list",
-    "parse_xl_info_scheduler",
     "parse_xl_list",
     "wrong_scheduler_error",
 ]
@@ -272,18 +271,6 @@ def parse_cpupool_list(text: str) -> dict[str, str]:
             raise XenParseError(idx + 1, lines[idx], f"duplicate pool {name!r}")
         pools[name] = m["sched"]
     return pools
-
-
-def parse_xl_info_scheduler(text: str) -> str:
-    """The `xen_scheduler` line of `xl info` (the scheduler of cpupool 0)."""
-    for idx, line in enumerate(_lines(text)):
-        key, sep, value = line.partition(":")
-        if sep and key.strip() == "xen_scheduler":
-            value = value.strip()
-            if not value:
-                raise XenParseError(idx + 1, line, "empty xen_scheduler")
-            return value
-    raise XenParseError(0, "", "no xen_scheduler line")
 
 
 def parse_sched_list(text: str) -> list[SchedRow]:
