@@ -80,7 +80,6 @@ __all__ = [
     "CgroupBackend",
     "CgroupConfig",
     "CgroupLayout",
-    "Throttling",
     "create_groups",
     "detect_layout",
     "managed_groups",

@@ -11,6 +11,10 @@ previous frame (xentop prints 0.0 for them) and rows whose CPU(sec) went down ar
 Caps: the scheduler of a domain is that of its cpupool (`xl cpupool-list`); a write that
 fails with the "wrong scheduler" texts re-detects the pools and is retried once with the
 other command. Every call uses an argument list (never a shell) and a timeout.
+
+Configuration: `XenConfig`, the `xen:` section, registered as backend "xen" at the end of
+this module with the rule it adds to the file (whole-second sample_period: `xentop -d`)
+and the `--check` of the tools.
 """
 
 from __future__ import annotations
