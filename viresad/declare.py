@@ -79,17 +79,21 @@ def default(f: Field) -> Any:
     return f.default
 
 
+def _number(value: float) -> str:
+    return str(int(value)) if float(value).is_integer() else f"{value:g}"
+
+
 def bounds(f: Field) -> str:
     """The declared numeric range: "(0, 1]", "> 0", ">= 2", or "" when unbounded."""
     d = declaration(f)
     lo, hi = d["minimum"], d["maximum"]
     if lo is not None and hi is not None:
         left, right = "(" if d["min_open"] else "[", ")" if d["max_open"] else "]"
-        return f"{left}{lo:g}, {hi:g}{right}"
+        return f"{left}{_number(lo)}, {_number(hi)}{right}"
     if lo is not None:
-        return f"{'>' if d['min_open'] else '>='} {lo:g}"
+        return f"{'>' if d['min_open'] else '>='} {_number(lo)}"
     if hi is not None:
-        return f"{'<' if d['max_open'] else '<='} {hi:g}"
+        return f"{'<' if d['max_open'] else '<='} {_number(hi)}"
     return ""
 
 
