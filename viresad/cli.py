@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import fields, replace
 
 from viresad import __version__
@@ -45,7 +45,7 @@ def _parser() -> argparse.ArgumentParser:
         metavar="FILE",
         help="take controller:, domains: and groups: from this daemon config",
     )
-    _add_param_flags(rp)
+    _add_param_flags(rp, "every domain's and group's value")
     rp.add_argument(
         "--group",
         action="append",
@@ -82,17 +82,21 @@ def _parser() -> argparse.ArgumentParser:
         help="take the controller: parameters from this daemon config",
     )
     ex.add_argument("--out", metavar="DIR", help="write per-controller CSV, JSON and PNG here")
+    _add_param_flags(ex, "the controller: parameters", skip=("filter",))  # --filters chooses
     return parser
 
 
-def _add_param_flags(parser: argparse.ArgumentParser) -> None:
+def _add_param_flags(
+    parser: argparse.ArgumentParser, what: str, skip: tuple[str, ...] = ()
+) -> None:
     """One flag per declared controller parameter: --a-min for a_min, a bool as --x/--no-x."""
     group = parser.add_argument_group(
         "controller parameters",
-        "override every domain's and group's value (from --config, else the defaults shown; "
-        "docs/configuration.md)",
+        f"override {what} (from --config, else the defaults shown; docs/configuration.md)",
     )
     for f in fields(FilterParams):
+        if f.name in skip:
+            continue
         kind, _ = scalar(f)
         d = declaration(f)
         value = default(f)
@@ -116,8 +120,22 @@ def _shown(value: object) -> str:
 _PARAMS = tuple(f.name for f in fields(FilterParams))
 
 
+def _overrides(args: argparse.Namespace) -> dict[str, object]:
+    """The parameters given as flags."""
+    return {k: getattr(args, k) for k in _PARAMS if getattr(args, k, None) is not None}
+
+
+def _refuse_problems(
+    what: str, params: FilterParams, overrides: Mapping[str, object], grouped: bool = False
+) -> None:
+    """UsageError for the first problem of `params`, naming the flag when one set it."""
+    for name, message in params.problems(grouped=grouped):
+        flag = f"--{name.replace('_', '-')}" if name in overrides else name
+        raise UsageError(f"{what}: {flag} {message}")
+
+
 def _replay_plan(args: argparse.Namespace, config: Config) -> tuple[list[str], Config]:
-    overrides = {k: getattr(args, k) for k in _PARAMS if getattr(args, k) is not None}
+    overrides = _overrides(args)
     filters = [overrides.get("filter", config.controller.filter)]
     if args.compare:
         filters = [f.strip() for f in args.compare.split(",") if f.strip()]
@@ -148,11 +166,21 @@ def _replay_plan(args: argparse.Namespace, config: Config) -> tuple[list[str], C
         checks += [(f"group {g.name}", g.params, True) for g in groups]
         for what, params, grouped in checks:
             candidate = params if f == ORACLE else replace(params, filter=f)
-            for name, message in candidate.problems(grouped=grouped):
-                flag = f"--{name.replace('_', '-')}" if name in overrides else name
-                raise UsageError(f"{what}: {flag} {message}")
+            _refuse_problems(what, candidate, overrides, grouped)
     plan = replace(config, controller=controller, domains=domains, groups=tuple(groups))
     return filters, plan
+
+
+def _experiment_params(args: argparse.Namespace, controllers: list[str]) -> FilterParams:
+    """--config's controller: (else the defaults) with the parameter flags, checked for each
+    of the paper's filters among the controllers."""
+    base = load(args.experiment_config).controller if args.experiment_config else FilterParams()
+    overrides = _overrides(args)
+    params = replace(base, **overrides)
+    for ctl in controllers:
+        candidate = replace(params, filter=ctl) if ctl in FILTERS else params
+        _refuse_problems(f"controller {ctl}", candidate, overrides)
+    return params
 
 
 def _run_replay(args: argparse.Namespace) -> int:
@@ -207,8 +235,7 @@ def _run_experiment(args: argparse.Namespace) -> int:
         if reason:
             raise UsageError(f"--backend cgroup: {reason}")
         runner = run_testbed_controller
-    params = load(args.experiment_config).controller if args.experiment_config else None
-    params = params or FilterParams()
+    params = _experiment_params(args, controllers)
     tables = {}
     for ctl in controllers:
         runs, summaries = [], []

@@ -6,13 +6,14 @@ import pytest
 from support.paths import REPO
 
 from viresad import configdoc
-from viresad.cli import _parser, _replay_plan
+from viresad.cli import _parser, _replay_plan, main
 from viresad.config import Config, load
 from viresad.declare import bounds, check, declaration, default, scalar
 from viresad.params import ADAPTIVE, GROUP_DEFAULT_THETA, FilterParams, group_params
 
 PARAMS = {f.name: f for f in fields(FilterParams)}
 RANGED = [f for f in PARAMS.values() if bounds(f)]
+EXPERIMENT_FLAGS = [f for f in PARAMS.values() if f.name != "filter"]  # --filters chooses
 
 
 def problems_of(**values):
@@ -134,6 +135,22 @@ def test_every_parameter_is_a_replay_flag(f):
     parsed = getattr(_parser().parse_args(["replay", "t.csv", *argv]), f.name)
     assert parsed == expected and type(parsed) is type(expected)
     assert getattr(_parser().parse_args(["replay", "t.csv"]), f.name) is None  # not given
+
+
+@pytest.mark.parametrize("f", EXPERIMENT_FLAGS, ids=[f.name for f in EXPERIMENT_FLAGS])
+def test_every_parameter_but_filter_is_an_experiment_flag(f):
+    argv, expected = _flag_sample(f)
+    assert getattr(_parser().parse_args(["experiment", *argv]), f.name) == expected
+
+
+def test_experiment_flags_set_and_check_the_parameters(capsys):
+    args = ["experiment", "--filters", "last"]
+    assert main(args) == 0
+    default_table = capsys.readouterr().out
+    assert main([*args, "--c", "0.5"]) == 0
+    assert capsys.readouterr().out != default_table
+    assert main(["experiment", "--filters", "kalman,hinf", "--theta", "1.5"]) == 2
+    assert "controller hinf: --theta must be < 1/v" in capsys.readouterr().err
 
 
 def test_flag_help_is_the_declared_help(capsys):
