@@ -182,7 +182,7 @@ class FakeDomainConfig:
     name: str = setting(help="The domain's name (its key under fake.domains).", restart=True)
     vcpus: int = setting(1, "vCPUs: the cap limit is 100 x vcpus.", minimum=1, restart=True)
     # A frozen dataclass: the factory makes an immutable default (ruff cannot tell).
-    demand: DemandConfig = setting(help="Its CPU demand.", factory=DemandConfig, restart=True)  # noqa: RUF009
+    demand: DemandConfig = setting(help="Its CPU demand.", factory=DemandConfig, restart=True)
     noise_pct: float = setting(
         2.0,
         "Std-dev of the Gaussian noise added to each sample's demand.",
