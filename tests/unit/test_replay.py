@@ -50,8 +50,8 @@ def test_summary_definitions():
 
 
 def test_compare_json_with_oracle(capsys):
-    assert main(["replay", str(TRACE), "--compare", "kalman,hinf,mcckf,last,oracle",
-                 "--format", "json"]) == 0  # fmt: skip
+    filters = "kalman,hinf,mcckf,last,oracle"
+    assert main(["replay", str(TRACE), "--compare", filters, "--format", "json"]) == 0
     doc = json.loads(capsys.readouterr().out)
     by = {f["filter"]: f for f in doc["filters"]}
     assert set(by) == {"kalman", "hinf", "mcckf", "last", "oracle"}
@@ -71,8 +71,8 @@ def test_flags_override_config(tmp_path, capsys):
 
 
 def test_mimo_group_flag_runs(capsys):
-    assert main(["replay", str(TRACE), "--group", "app=web,db", "--filter", "hinf",
-                 "--format", "json"]) == 0  # fmt: skip
+    args = ["--group", "app=web,db", "--filter", "hinf", "--format", "json"]
+    assert main(["replay", str(TRACE), *args]) == 0
     doc = json.loads(capsys.readouterr().out)
     assert doc["filters"][0]["intervals"] == 80
 
@@ -108,8 +108,10 @@ def test_gzip_trace_and_missing_file(tmp_path):
 def test_console_script_runs_as_a_process():
     proc = subprocess.run(
         [sys.executable, "-m", "viresad", "replay", str(TRACE), "--compare", "kalman,last"],
-        capture_output=True, text=True, timeout=60,
-    )  # fmt: skip
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert proc.returncode == 0, proc.stderr
     assert "kalman" in proc.stdout and "last" in proc.stdout
 
@@ -117,8 +119,10 @@ def test_console_script_runs_as_a_process():
 def test_real_rubis_traces(shared_dir):
     for path in sorted((shared_dir / "data" / "viresa-rubis").glob("*.csv")):
         trace = read_trace(path)
-        runs = {f: summarize(trace, replay(trace, f, lambda _: FilterParams()))
-                for f in ("kalman", "hinf", "mcckf", "last", "oracle")}  # fmt: skip
+        runs = {
+            f: summarize(trace, replay(trace, f, lambda _: FilterParams()))
+            for f in ("kalman", "hinf", "mcckf", "last", "oracle")
+        }
         assert runs["oracle"].shortfall == 0.0
         assert all(r.intervals == 99 for r in runs.values())
         # all filters allocate above the mean usage on these traces
