@@ -13,8 +13,8 @@ from dataclasses import dataclass, fields, replace
 from typing import Any
 
 from viresad.declare import check, setting
+from viresad.filters import PAPER_FILTERS
 
-PAPER_FILTERS = ("kalman", "hinf", "mcckf", "last")
 ADAPTIVE = "adaptive"
 FILTERS = (*PAPER_FILTERS, ADAPTIVE)
 
