@@ -9,6 +9,8 @@ from support.daemon_proc import DaemonProcess
 
 CONFIG = """\
 backend: fake
+sample_period: {sample_period}
+interval: {interval}
 fake:
   speedup: {speedup}
   domains:
@@ -19,13 +21,21 @@ metrics: {{listen: "127.0.0.1:0"}}
 """
 
 
+def config(
+    speedup: float, filter: str, c: float, sample_period: float = 1, interval: float = 5
+) -> str:
+    return CONFIG.format(
+        speedup=speedup, filter=filter, c=c, sample_period=sample_period, interval=interval
+    )
+
+
 @pytest.fixture
 def daemon(tmp_path):
     started = []
 
-    def start(speedup=20, filter="kalman", c=0.8):
+    def start(speedup=20, filter="kalman", c=0.8, sample_period=1, interval=5):
         cfg = tmp_path / "host.yaml"
-        cfg.write_text(CONFIG.format(speedup=speedup, filter=filter, c=c))
+        cfg.write_text(config(speedup, filter, c, sample_period, interval))
         d = DaemonProcess(cfg)
         started.append(d)
         d.config_path = cfg
@@ -49,13 +59,15 @@ def test_interval_lines_and_metrics_agree(daemon):
     assert 'viresad_cap_writes_total{result="ok"}' in text
 
 
-def test_sigterm_stops_within_two_seconds(daemon):
-    d = daemon(speedup=1)  # real time: the loop sleeps a whole second between samples
+def test_sigterm_interrupts_the_sleep(daemon):
+    # Real time, 10 s between samples: after "started" the loop sleeps to its first sample.
+    d = daemon(speedup=1, sample_period=10, interval=10)
     d.wait_for(r"started")
     t0 = time.monotonic()
     d.signal(signal.SIGTERM)
-    assert d.proc.wait(5) == 0
-    assert time.monotonic() - t0 < 2.0
+    assert d.proc.wait(15) == 0
+    # Half the sleep: a busy machine's slow exit passes, sleeping it out does not.
+    assert time.monotonic() - t0 < 5.0
     d.wait_for(r"stopped")
 
 
@@ -66,7 +78,7 @@ def test_sighup_reload_invalid_keeps_running_then_valid_applies(daemon):
     d.signal(signal.SIGHUP)
     d.wait_for(r"reload rejected, keeping the running config: .*controller\.c")
     d.wait_for(r"interval \d+: .*web usage +40\.0% pred +40\.0% cap +50")
-    d.config_path.write_text(CONFIG.format(speedup=20, filter="kalman", c=0.5))
+    d.config_path.write_text(config(20, "kalman", 0.5))
     d.signal(signal.SIGHUP)
     d.wait_for(r"configuration reloaded")
     d.wait_for(r"web usage +40\.0% pred +40\.0% cap +80")  # 40 / 0.5

@@ -24,9 +24,10 @@ def test_control_resumes_within_one_interval_after_the_fault_clears(fault_run):
     # The interval in progress when the fault clears may be partial; the next one must be
     # normal. xentop faults add its restart: one period to respawn, one first frame dropped.
     slow = [
-        (c.label, c.recovery_s) for c in fault_run.cases
+        (c.label, c.recovery_s)
+        for c in fault_run.cases
         if not c.recovered or c.recovery_s > 2 * INTERVAL_S + 3
-    ]  # fmt: skip
+    ]
     assert slow == []
 
 
@@ -37,12 +38,17 @@ def test_no_forbidden_cap_write(fault_run):
 def test_errors_are_counted_by_operation_and_kind(fault_run):
     text = fault_run.metrics_text
     for op, kind in (
-        ("list", "exit_status"), ("list", "timeout"), ("list", "parse"),
-        ("set_cap", "exit_status"), ("set_cap", "timeout"), ("sample", "parse"),
+        ("list", "exit_status"),
+        ("list", "timeout"),
+        ("list", "parse"),
+        ("set_cap", "exit_status"),
+        ("set_cap", "timeout"),
+        ("sample", "parse"),
         ("sample", "exit_status"),
-    ):  # fmt: skip
-        assert re.search(rf'viresad_backend_errors_total\{{kind="{kind}",operation="{op}"\}} [1-9]',
-                         text), (op, kind)  # fmt: skip
+    ):
+        assert re.search(
+            rf'viresad_backend_errors_total\{{kind="{kind}",operation="{op}"\}} [1-9]', text
+        ), (op, kind)
 
 
 def test_errors_are_logged_once_per_kind_per_minute_with_details(fault_run):
@@ -57,10 +63,12 @@ def test_errors_are_logged_once_per_kind_per_minute_with_details(fault_run):
         gaps = [(b - a).total_seconds() for a, b in itertools.pairwise(times)]
         assert all(g >= 60 for g in gaps), (kind, gaps)
     # ... while every occurrence is counted
-    counted = float(re.search(
-        r'viresad_backend_errors_total\{kind="exit_status",operation="list"\} ([\d.]+)',
-        fault_run.metrics_text,
-    ).group(1))  # fmt: skip
+    counted = float(
+        re.search(
+            r'viresad_backend_errors_total\{kind="exit_status",operation="list"\} ([\d.]+)',
+            fault_run.metrics_text,
+        ).group(1)
+    )
     assert counted > len(logged["list/exit_status"])
     detail = next(line for line in fault_run.log if " ERROR list/exit_status" in line)
     assert "mock_xen/xl list -c" in detail and "exit 1" in detail

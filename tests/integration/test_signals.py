@@ -1,5 +1,6 @@
 """Signals at any moment (mid-write included), bad configs at start, and what is written."""
 
+import os
 import random
 import signal
 import subprocess
@@ -7,34 +8,28 @@ import sys
 import time
 
 from support.daemon_proc import DaemonProcess
-from support.xen_faults import MOCK_DIR, WEB, _check_calls, _state, mockxen
+from support.mock_xen import mockxen
+from support.xen_host import WEB, MockXenHost, check_calls, config_text
 
 from viresad.config import Config
 
-CONFIG = (
-    f"backend: xen\nxen: {{xl: {MOCK_DIR / 'xl'}, xentop: {MOCK_DIR / 'xentop'}, timeout_s: 2}}\n"
-    "sample_period: 1\ninterval: 1\ncontroller: {filter: last}\nexclude: [backup]\n"
-    "metrics: {listen: '127.0.0.1:0'}\n"
-)
+CONFIG = config_text(timeout_s=2)
 
 
 def test_sighup_and_sigterm_at_random_moments_even_mid_write(tmp_path):
-    state_path = tmp_path / "state.json"
-    state = _state(tmp_path)
+    host = MockXenHost(tmp_path)
     # Every cap write takes effect, then xl lingers 0.7 s: signals land mid-write.
-    state["faults"] = {"sched-credit2": {"hang_after_s": 0.7, "match": ["-c"]}}
-    mockxen.write_state(str(state_path), state)
-    cfg = tmp_path / "host.yaml"
-    cfg.write_text(CONFIG)
-    d = DaemonProcess(cfg, env={mockxen.STATE_ENV: str(state_path)})
+    host.state["faults"] = {"sched-credit2": {"hang_after_s": 0.7, "match": ["-c"]}}
+    host.write()
+    d = host.daemon(CONFIG)
     rng = random.Random(5)
-    web = next(x for x in state["domains"] if x["name"] == WEB)
+    web = host.domain(WEB)
     try:
         d.wait_metrics_port()
         d.wait_for(r"interval 2: ")
         for i in range(6):
             web["demand_pct"] = 30 + 10 * i  # a new cap to write every time
-            mockxen.write_state(str(state_path), state)
+            host.write()
             time.sleep(rng.uniform(0.2, 1.2))
             d.signal(signal.SIGHUP)
         d.wait_for(r"configuration reloaded")
@@ -48,25 +43,24 @@ def test_sighup_and_sigterm_at_random_moments_even_mid_write(tmp_path):
         assert time.monotonic() - t0 < 2.0 + 2.0
     finally:
         d.stop()
-    assert _check_calls(state["calls_log"]) == []
-    assert len(mockxen.sched_set_calls(state["calls_log"])) >= 3
+    assert check_calls(host.calls_log) == []
+    assert len(host.set_calls()) >= 3
 
 
 def test_invalid_config_starts_nothing(tmp_path):
-    state_path = tmp_path / "state.json"
-    state = _state(tmp_path)
-    mockxen.write_state(str(state_path), state)
-    cfg = tmp_path / "host.yaml"
-    cfg.write_text(CONFIG + "controller: {c: 2}\nbogus: 1\n")
+    host = MockXenHost(tmp_path)
+    cfg = host.write_config(CONFIG + "controller: {c: 2}\nbogus: 1\n")
     proc = subprocess.run(
         [sys.executable, "-m", "viresad", "--config", str(cfg)],
-        capture_output=True, text=True, timeout=30,
-        env={**__import__("os").environ, mockxen.STATE_ENV: str(state_path)},
-    )  # fmt: skip
+        capture_output=True,
+        text=True,
+        timeout=30,
+        env={**os.environ, **host.env},
+    )
     assert proc.returncode == 2
     assert f"{cfg}:" in proc.stderr and "duplicate key" in proc.stderr
     assert "bogus: unknown key" in proc.stderr
-    assert mockxen.read_calls(state["calls_log"]) == []  # no xl was ever run
+    assert mockxen.read_calls(host.calls_log) == []  # no xl was ever run
     assert "started" not in proc.stderr
 
 
@@ -83,9 +77,11 @@ def test_daemon_writes_nothing_but_caps(tmp_path):
     before = (cfg.read_bytes(), cfg.stat().st_mtime_ns)
     proc = subprocess.Popen(
         [sys.executable, "-m", "viresad", "--config", str(cfg)],
-        cwd=work, stderr=subprocess.PIPE, text=True,
-        env={**__import__("os").environ, "TMPDIR": str(work), "HOME": str(work)},
-    )  # fmt: skip
+        cwd=work,
+        stderr=subprocess.PIPE,
+        text=True,
+        env={**os.environ, "TMPDIR": str(work), "HOME": str(work)},
+    )
     time.sleep(3)
     proc.send_signal(signal.SIGTERM)
     assert proc.wait(10) == 0

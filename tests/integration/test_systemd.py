@@ -6,7 +6,7 @@ import time
 
 import pytest
 from support.daemon_proc import DaemonProcess
-from support.xen_faults import MOCK_DIR, _state, mockxen
+from support.xen_host import MockXenHost, config_text
 
 from viresad.sdnotify import Notifier
 
@@ -61,26 +61,16 @@ def test_notifier_protocol(notify):
 
 
 def test_daemon_notifies_and_watchdog_stops_while_stuck(tmp_path, notify):
-    state_path = tmp_path / "state.json"
-    state = _state(tmp_path)
-    mockxen.write_state(str(state_path), state)
-    cfg = tmp_path / "host.yaml"
-    cfg.write_text(
-        f"backend: xen\nxen: {{xl: {MOCK_DIR / 'xl'}, xentop: {MOCK_DIR / 'xentop'}, "
-        "timeout_s: 8}\nsample_period: 1\ninterval: 1\nmetrics: {listen: ''}\n"
-    )
-    env = {
-        mockxen.STATE_ENV: str(state_path),
-        "NOTIFY_SOCKET": notify.path,
-        "WATCHDOG_USEC": "30000000",
-    }
+    host = MockXenHost(tmp_path)
+    cfg = host.write_config(config_text(timeout_s=8, metrics={"listen": ""}))
+    env = {**host.env, "NOTIFY_SOCKET": notify.path, "WATCHDOG_USEC": "30000000"}
     d = DaemonProcess(cfg, env=env)
     try:
         assert notify.collect_until("WATCHDOG=1", 2, timeout_s=20) == 2
         assert notify.messages[0][1].startswith("READY=1")
         # Every xl call now hangs (up to its 8 s timeout): the loop is stuck in a call.
-        state["faults"] = {"*": {"hang_s": 60}}
-        mockxen.write_state(str(state_path), state)
+        host.state["faults"] = {"*": {"hang_s": 60}}
+        host.write()
         t_fault = time.monotonic()
         notify.collect(12)  # the mapping refresh (every 5 s) runs into the 8-s hang
         t_end = time.monotonic()
@@ -88,8 +78,8 @@ def test_daemon_notifies_and_watchdog_stops_while_stuck(tmp_path, notify):
         marks = [t_fault, *pings, t_end]
         gaps = [b - a for a, b in itertools.pairwise(marks)]
         assert max(gaps) >= 5.0, gaps  # no ping while the loop waited on xl
-        state.pop("faults")
-        mockxen.write_state(str(state_path), state)
+        host.state.pop("faults")
+        host.write()
         # fed again once it recovered
         assert notify.collect_until("WATCHDOG=1", 3, timeout_s=20) == 3
         assert d.stop() == 0

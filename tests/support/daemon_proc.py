@@ -11,7 +11,11 @@ import sys
 import threading
 import time
 import urllib.request
+from collections.abc import Callable
 from pathlib import Path
+from typing import TypeVar
+
+T = TypeVar("T")
 
 
 class DaemonProcess:
@@ -20,9 +24,12 @@ class DaemonProcess:
         self._queue: queue.Queue[str] = queue.Queue()
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "viresad", "--config", str(config)],
-            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, stdin=subprocess.DEVNULL,
-            text=True, env={**os.environ, **(env or {})},
-        )  # fmt: skip
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+            stdin=subprocess.DEVNULL,
+            text=True,
+            env={**os.environ, **(env or {})},
+        )
         self._reader = threading.Thread(target=self._read, daemon=True)
         self._reader.start()
         self.port: int | None = None
@@ -48,6 +55,13 @@ class DaemonProcess:
                 return m
         raise AssertionError(f"no log line matching {pattern!r}; log:\n" + "\n".join(self.lines))
 
+    def drain(self) -> list[str]:
+        """The log lines that arrived but were not read by wait_for() yet."""
+        lines = []
+        while not self._queue.empty():
+            lines.append(self._queue.get())
+        return lines
+
     def wait_metrics_port(self) -> int:
         self.port = int(self.wait_for(r"metrics on http://[^:]+:(\d+)/metrics").group(1))
         return self.port
@@ -69,3 +83,20 @@ class DaemonProcess:
             if self.proc.poll() is None:
                 self.proc.kill()
                 self.proc.wait()
+
+
+def wait_until(predicate: Callable[[], T], timeout_s: float = 20.0, what: str = "") -> T | None:
+    """Poll `predicate` (OSError counts as not yet: /metrics may not answer) until it gives a
+    true value, returned. After `timeout_s`: AssertionError naming `what`, else None."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        try:
+            value = predicate()
+        except OSError:
+            value = None
+        if value:
+            return value
+        time.sleep(0.2)
+    if what:
+        raise AssertionError(f"timed out waiting for {what}")
+    return None

@@ -20,9 +20,19 @@ from viresad.loop import ControlLoop
 from viresad.metrics import Metrics
 
 WEIRD_NAMES = (
-    "web 1", "db;rm -rf /", "$(reboot)", "`id`", "quote'd \"x\"", "домен-κ-名前",
-    "n" * 64, "tab\tname", "--help", "-c", "x--migratedaway", "y--incoming",
-)  # fmt: skip
+    "web 1",
+    "db;rm -rf /",
+    "$(reboot)",
+    "`id`",
+    'quote\'d "x"',
+    "домен-κ-名前",
+    "n" * 64,
+    "tab\tname",
+    "--help",
+    "-c",
+    "x--migratedaway",
+    "y--incoming",
+)
 MODELS = (
     DemandConfig(model="constant", pct=35.0),
     DemandConfig(model="sine", pct=50.0, amplitude_pct=30.0, period_s=90.0),
@@ -30,6 +40,7 @@ MODELS = (
     DemandConfig(model="wl2"),
     DemandConfig(model="step", pct=15.0, step_pct=80.0, at_s=200.0),
 )
+# No read_caps fault: it runs once, at start, so one injected later would never fire.
 FAULTS = (
     ("poll", "exit_status"),
     ("poll", "timeout"),
@@ -37,7 +48,7 @@ FAULTS = (
     ("set_cap", "exit_status"),
     ("set_cap", "timeout"),
     ("set_cap", "not_found"),
-)  # fmt: skip  (read_caps runs once, at start: a fault injected later would never fire)
+)
 
 
 @dataclass
@@ -67,11 +78,14 @@ def run_soak(
     fake = FakeConfig(speedup=1.0, seed=seed, domains=tuple(_spec(rng, n) for n in names))
     excluded = names[:3]
     config: Config = build(
-        {"exclude": excluded, "controller": {"a_max": 400, "a_min": 10},
-         "domains": {names[5]: {"filter": "hinf", "a_max": 150}},
-         "groups": {"app": {"domains": names[6:8], "filter": "kalman"}}},
+        {
+            "exclude": excluded,
+            "controller": {"a_max": 400, "a_min": 10},
+            "domains": {names[5]: {"filter": "hinf", "a_max": 150}},
+            "groups": {"app": {"domains": names[6:8], "filter": "kalman"}},
+        },
         "soak",
-    )  # fmt: skip
+    )
     config = config.with_sections(fake=fake)
     clock = ManualClock()
     backend = FakeBackend(fake, clock, sample_period_s=config.sample_period)
