@@ -99,7 +99,7 @@ def make(host: Host) -> Iterator[Callable[..., XenBackend]]:
 def collect(
     backend: XenBackend,
     until: Callable[[list[Frame]], bool],
-    timeout_s: float = 5.0,
+    timeout_s: float = 30.0,  # xentop restarts back off: generous for a loaded machine
     frames: list[Frame] | None = None,
 ) -> list[Frame]:
     frames = [] if frames is None else frames

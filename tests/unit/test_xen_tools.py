@@ -559,7 +559,7 @@ def test_mock_xl_faults(tmp_path: Path) -> None:
         "list": {"truncate": True, "every": 2},
         "cpupool-list": {"garbage": True},
         "sched-credit": {"exit_code": 3, "stderr": mockxen.NO_XEN_STDERR, "match": ["-c"]},
-        "info": {"hang_s": 0.4, "times": 1},
+        "info": {"hang_s": 3.0, "times": 1},
     }
     mockxen.write_state(str(state_path), state)
     assert parse_xl_list(_run([XL, "list"], state_path).stdout)
@@ -573,10 +573,10 @@ def test_mock_xl_faults(tmp_path: Path) -> None:
     assert _run([XL, "sched-credit"], state_path).returncode == 0  # no -c: no fault
     t0 = time.monotonic()
     _run([XL, "info"], state_path)
-    assert time.monotonic() - t0 >= 0.4
+    assert time.monotonic() - t0 >= 3.0
     t0 = time.monotonic()
     _run([XL, "info"], state_path)  # times=1: the fault fired once
-    assert time.monotonic() - t0 < 0.4
+    assert time.monotonic() - t0 < 3.0  # a mock call is ~0.1 s, even on a loaded machine
     calls = [c["argv"][1:] for c in mockxen.read_calls(str(state_path) + ".calls")]
     assert calls[:3] == [["list"]] * 3
     assert ["sched-credit", "-d", "1", "-c", "5"] in calls
