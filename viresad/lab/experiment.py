@@ -22,9 +22,9 @@ from dataclasses import replace
 import numpy as np
 
 from viresad.allocation import allocate
-from viresad.backends.fake import FakeBackend
+from viresad.backends.fake import DemandConfig, FakeBackend, FakeConfig, FakeDomainConfig
 from viresad.clock import ManualClock
-from viresad.config import Config, DemandConfig, FakeConfig, FakeDomainConfig
+from viresad.config import Config
 from viresad.filters.bank import BankStep
 from viresad.lab.results import INTERVAL_S, TIERS, Summary, summarize, tier_columns
 from viresad.loop import ControlLoop
@@ -109,7 +109,13 @@ def run_controller(
     wl = WORKLOADS[workload]
     fake = simulated_host(workload, seed)
     p = controller_params(controller, params)
-    config = Config(backend="fake", fake=fake, controller=p, sample_period=1.0, interval=INTERVAL_S)
+    config = Config(
+        backend="fake",
+        sections={"fake": fake},
+        controller=p,
+        sample_period=1.0,
+        interval=INTERVAL_S,
+    )
     clock = ManualClock()
     backend = FakeBackend(fake, clock, sample_period_s=config.sample_period)
     estimator = None

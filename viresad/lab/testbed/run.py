@@ -57,12 +57,13 @@ import numpy as np
 from viresad.backends.base import BackendError
 from viresad.backends.cgroup import (
     CgroupBackend,
+    CgroupConfig,
     detect_layout,
     managed_groups,
     move_pid,
 )
 from viresad.clock import RealClock
-from viresad.config import CgroupConfig, Config
+from viresad.config import Config
 from viresad.lab.experiment import controller_params
 from viresad.lab.results import INTERVAL_S, TIERS, Summary, summarize, tier_columns
 from viresad.loop import ControlLoop
@@ -451,7 +452,11 @@ def run_testbed(
                 os.sched_setaffinity(0, {CLIENT_CPU})
 
             config = Config(
-                backend="cgroup", cgroup=cg, controller=p, sample_period=1.0, interval=INTERVAL_S
+                backend="cgroup",
+                sections={"cgroup": cg},
+                controller=p,
+                sample_period=1.0,
+                interval=INTERVAL_S,
             )
             backend = CgroupBackend(cg, sample_period_s=1.0)
             backend.start()
