@@ -14,6 +14,7 @@ from viresad.declare import declaration, default, scalar
 from viresad.params import FILTERS, FilterParams, GroupSpec, group_params
 from viresad.replay import ORACLE, format_table, replay, summarize, write_runs_csv
 from viresad.trace import TraceError, read_trace
+from viresad.workloads import WORKLOADS
 
 EXIT_USAGE = 2
 EXIT_INTERRUPTED = 130  # 128 + SIGINT, as shells report it
@@ -66,11 +67,11 @@ def _parser() -> argparse.ArgumentParser:
         allow_abbrev=False,
         help="the paper's closed-loop comparison of controllers (simulated host)",
     )
-    ex.add_argument("--workload", choices=("wl1", "wl2"), default="wl1")
+    ex.add_argument("--workload", choices=tuple(WORKLOADS), default="wl1")
     ex.add_argument(
         "--filters",
         default="kalman,hinf,mcckf,last,static",
-        help="comma-separated: kalman, hinf, mcckf, last, static, oracle",
+        help=f"comma-separated: {', '.join((*FILTERS, 'static', 'oracle'))}",
     )
     ex.add_argument("--backend", choices=("fake", "cgroup"), default="fake")
     ex.add_argument("--repeat", type=int, default=1, help="runs per controller (seeds S..S+N-1)")

@@ -1,7 +1,7 @@
 """A churn-and-faults soak of the control loop on the fake backend, with invariant checks.
 
-Shared by tests/test_soak.py (a short run) and benchmarks/reliability.py (the long run
-whose figures the README records). Time is a ManualClock: nothing here sleeps.
+Shared by tests/integration/test_soak.py (a short run) and benchmarks/reliability.py (the
+long run whose figures docs/operating.md records). Time is a ManualClock: nothing here sleeps.
 """
 
 from __future__ import annotations

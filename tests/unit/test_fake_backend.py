@@ -17,9 +17,9 @@ from viresad.backends.fake import (
     FakeConfig,
     FakeDomainConfig,
     response_time_s,
-    wl_clients,
 )
 from viresad.clock import ManualClock
+from viresad.workloads import WL1
 
 
 def dom(name: str, model: str = "constant", noise: float = 0.0, **kw) -> FakeDomainConfig:
@@ -217,7 +217,7 @@ def test_wl1_schedule_levels():
     assert by_mid[49.5] == pytest.approx(35.0) and by_mid[50.5] == pytest.approx(60.0)
     assert by_mid[124.5] == pytest.approx(60.0) and by_mid[125.5] == pytest.approx(35.0)
     assert by_mid[300.5] == pytest.approx(60.0)  # repeats every 250 s
-    assert list(wl_clients(np.array([10.0, 60.0, 130.0, 160.0, 230.0]), 700, 500)) == [
+    assert list(WL1.clients(np.array([10.0, 60.0, 130.0, 160.0, 230.0]), 700, 500)) == [
         700,
         1200,
         700,

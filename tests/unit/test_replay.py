@@ -160,7 +160,7 @@ def test_adaptive_in_replay_flags_and_refusals(capsys):
 
 
 def test_adaptive_on_real_traces_cuts_the_shortfall(shared_dir):
-    """The README's claim, on the three RUBiS runs together: less shortfall than Kalman."""
+    """docs/research.md's claim, on the three RUBiS runs together: less shortfall than Kalman."""
     total = {"kalman": 0.0, "adaptive": 0.0}
     for path in sorted((shared_dir / "data" / "viresa-rubis").glob("*.csv")):
         trace = read_trace(path)

@@ -96,7 +96,6 @@ __all__ = [
     "FakeConfig",
     "FakeDomainConfig",
     "response_time_s",
-    "wl_clients",
 ]
 
 DOM0_NAME = "Domain-0"
@@ -273,9 +272,6 @@ def queue_response_time_s(
     """
     rho = np.minimum(np.asarray(demand_pct, dtype=float) / limit_pct, QUEUE_RHO_MAX)
     return service_s / (1.0 - rho) + np.asarray(backlog_pct, dtype=float) / limit_pct
-
-
-wl_clients = WL1.clients  # the paper's schedule (WL1's = WL2's), kept importable from here
 
 
 def _bursty(model: str) -> bool:

@@ -1,7 +1,7 @@
 """Shared code of the mock `xl` and `xentop` used by the tests (never by the daemon).
 
-Both mocks reproduce the output formats and error texts of Xen 4.17's tools (see the
-shared xen-tools.md and tests/data/xen/) and are driven by a JSON state file whose path
+Both mocks reproduce the output formats and error texts of Xen 4.17's tools (see
+docs/xen-tools.md and tests/data/xen/) and are driven by a JSON state file whose path
 is in $VIRESAD_MOCK_XEN_STATE. The state is re-read on every `xl` call and before every
 `xentop` frame, so a test may change it while the daemon runs. Only json, os, signal,
 sys and time are imported, to keep start-up fast.

@@ -14,11 +14,11 @@ think so that clients added at once do not fire in step. The table's per-state "
 waiting time" column is not used (RUBiS uses it only when TPC-W think time is off).
 
 Transition table (`browse_only_transitions.txt`, from the RUBiS distribution, Copyright
-2002 Rice University, E. Cecchet and J. Marguerite, BSD-style licence; see the README's
-note): columns are the FROM state, rows the TO state; the "Back probability" row sends
-the client to the page it came from, "End of Session" ends the session (the client starts
-a new one at Home after a think). A column's probabilities are normalized to sum to one
-(the shipped columns sum to 0.99-1.2).
+2002 Rice University, E. Cecchet and J. Marguerite, BSD-style licence; see README.md
+here, "Licence and citation (RUBiS)"): columns are the FROM state, rows the TO state; the
+"Back probability" row sends the client to the page it came from, "End of Session" ends
+the session (the client starts a new one at Home after a think). A column's probabilities
+are normalized to sum to one (the shipped columns sum to 0.99-1.2).
 
 Page parameters are drawn uniformly from the generated id ranges (RUBiS's client parses
 the ids out of the previous page; this one keeps the session's category and region, and

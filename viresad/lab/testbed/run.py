@@ -76,7 +76,7 @@ from .db import PostgresCluster, Sizes, find_pg_bin, free_port, generate
 
 CONTROLLERS = (*FILTERS, "static")
 CGROUP_ROOT = "/sys/fs/cgroup"
-# Paper clients x DEFAULT_SCALE = emulated clients (see viresad/lab/testbed/README.md, "Scaling").
+# Paper clients x DEFAULT_SCALE = emulated clients (README.md here, "Workload and scaling").
 DEFAULT_SCALE = 0.5
 # CPU per page of the web tier (app.py, "Render cost"): with DEFAULT_SCALE, 350 clients load
 # the web tier to ~40 % of a CPU and 600 to ~70 %, as the simulated host's 700 and 1,200.
