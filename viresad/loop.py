@@ -13,36 +13,17 @@ import logging
 import threading
 import time
 from collections.abc import Callable, Sequence
-from typing import Protocol
-
-import numpy as np
 
 from viresad.backends.base import Backend, BackendError, DomainInfo
 from viresad.caps import CapWriter
 from viresad.clock import Clock
 from viresad.config import Config, apply_reload
 from viresad.domains import DomainTracker
-from viresad.filters.bank import BankStep, DomainBank
-from viresad.metrics import DomainStatus, ErrorLog, Metrics, Snapshot
+from viresad.filters.bank import DomainBank, Estimator
+from viresad.metrics import DomainStatus, ErrorLog, Metrics, Snapshot, describe_interval
 from viresad.params import ADAPTIVE
 
 log = logging.getLogger(__name__)
-
-DETAIL_DOMAINS = 4  # up to this many domains, the interval log line lists each one
-
-
-class Estimator(Protocol):
-    """What the loop needs from the filters: the DomainBank, or an experiment's oracle."""
-
-    def step(
-        self,
-        names: Sequence[str],
-        usage: np.ndarray,
-        cap: np.ndarray | None = None,
-        throttled: np.ndarray | None = None,
-    ) -> BankStep: ...
-
-    def remove(self, name: str) -> None: ...
 
 
 def _filter_bank(config: Config) -> DomainBank:
@@ -162,7 +143,10 @@ class ControlLoop:
         self.metrics.subsystem("control", True, duration)
         self.metrics.subsystem("caps", caps_ok, duration)
         self.metrics.last_control.set(time.time())
-        self._log_interval(snapshot, len(measured.infos), duration)
+        if log.isEnabledFor(logging.INFO):
+            dry = " [dry run]" if self.config.dry_run else ""
+            summary = describe_interval(snapshot, len(measured.infos), duration)
+            log.info("interval %d%s: %s", snapshot.interval, dry, summary)
         return snapshot
 
     def run(
@@ -206,24 +190,3 @@ class ControlLoop:
     def on_exit(self) -> None:
         """Apply on_exit: leave the caps, restore those read at start, or uncap."""
         self._caps.on_exit(self.config, self._domains.refs())
-
-    def _log_interval(self, snap: Snapshot, measured: int, duration_s: float) -> None:
-        if not log.isEnabledFor(logging.INFO):
-            return
-        if len(snap.domains) <= DETAIL_DOMAINS:
-            parts = []
-            for d in snap.domains:
-                rt = f" mRT {d.response_time_s:.2f}s" if d.response_time_s is not None else ""
-                parts.append(
-                    f"{d.name} usage {d.usage_pct:5.1f}% pred {d.prediction_pct:5.1f}% "
-                    f"cap {d.cap_pct:3d}{rt}"
-                )
-            body = " | ".join(parts) or "no domains with samples"
-        else:
-            mean = np.mean([d.usage_pct for d in snap.domains])
-            body = (
-                f"{len(snap.domains)} domains, {measured} stepped, "
-                f"mean usage {mean:.1f}%, step {duration_s * 1e3:.1f} ms"
-            )
-        dry = " [dry run]" if self.config.dry_run else ""
-        log.info("interval %d%s: %s", snap.interval, dry, body)

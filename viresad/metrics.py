@@ -262,6 +262,27 @@ class ErrorLog:
         return False
 
 
+DETAIL_DOMAINS = 4  # up to this many domains, the interval log line lists each one
+
+
+def describe_interval(snap: Snapshot, measured: int, duration_s: float) -> str:
+    """The body of the loop's per-interval log line: each domain, or a summary of many."""
+    if len(snap.domains) > DETAIL_DOMAINS:
+        mean = sum(d.usage_pct for d in snap.domains) / len(snap.domains)
+        return (
+            f"{len(snap.domains)} domains, {measured} stepped, "
+            f"mean usage {mean:.1f}%, step {duration_s * 1e3:.1f} ms"
+        )
+    parts = []
+    for d in snap.domains:
+        rt = f" mRT {d.response_time_s:.2f}s" if d.response_time_s is not None else ""
+        parts.append(
+            f"{d.name} usage {d.usage_pct:5.1f}% pred {d.prediction_pct:5.1f}% "
+            f"cap {d.cap_pct:3d}{rt}"
+        )
+    return " | ".join(parts) or "no domains with samples"
+
+
 def serve(metrics: Metrics, host: str, port: int):  # -> (server, thread)
     """Start the /metrics endpoint on the configured address only."""
     from prometheus_client import start_http_server

@@ -10,7 +10,7 @@ from support.paths import DATA
 
 from viresad import __version__
 from viresad.backends.base import BackendError
-from viresad.metrics import DomainStatus, ErrorLog, Metrics, Snapshot
+from viresad.metrics import DomainStatus, ErrorLog, Metrics, Snapshot, describe_interval
 
 GOLDEN = DATA / "metrics.golden"
 
@@ -82,3 +82,15 @@ def test_error_log_counts_every_error_and_logs_the_first(caplog):
     labels = {"operation": "poll", "kind": "timeout"}
     assert m.registry.get_sample_value("viresad_backend_errors_total", labels) == 3
     assert [r.getMessage() for r in caplog.records] == ["poll/timeout: xentop timed out"]
+
+
+def test_interval_line_lists_few_domains_and_summarises_many():
+    one = DomainStatus("web", 1, "kalman", 40.0, 42.5, 53, 0.6, response_time_s=0.25)
+    assert describe_interval(Snapshot(3, 0.0, (one,)), 1, 0.002) == (
+        "web usage  40.0% pred  42.5% cap  53 mRT 0.25s"
+    )
+    assert describe_interval(Snapshot(3, 0.0), 0, 0.002) == "no domains with samples"
+    many = tuple(DomainStatus(f"d{i}", i + 1, "mcckf", 10.0 * i, 0.0, 20, 0.5) for i in range(5))
+    assert describe_interval(Snapshot(4, 0.0, many), 3, 0.0123) == (
+        "5 domains, 3 stepped, mean usage 20.0%, step 12.3 ms"
+    )

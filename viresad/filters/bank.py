@@ -15,6 +15,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 
@@ -384,6 +385,20 @@ class BankStep:
     def empty(cls) -> BankStep:
         e = np.zeros(0)
         return cls((), e, e, e, e, e, e, np.zeros(0, dtype=bool))
+
+
+class Estimator(Protocol):
+    """What the loop needs from the filters: the DomainBank, or an experiment's oracle."""
+
+    def step(
+        self,
+        names: Sequence[str],
+        usage: np.ndarray,
+        cap: np.ndarray | None = None,
+        throttled: np.ndarray | None = None,
+    ) -> BankStep: ...
+
+    def remove(self, name: str) -> None: ...
 
 
 class DomainBank:
