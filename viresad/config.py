@@ -63,7 +63,7 @@ class Config:
     source: str = "<defaults>"
     # The choices are the registered backends' names (viresad.backends.names()).
     backend: str = setting(
-        "fake", "Where the domains are: a registered backend (xen, fake, cgroup).", restart=True
+        "fake", "Where the domains are: the name of a registered backend.", restart=True
     )
     sections: Mapping[str, object] = setting(
         help="One section per registered backend, its top-level key the backend's name.",
