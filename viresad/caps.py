@@ -9,6 +9,7 @@ defers the rest instead of stalling the loop. The writer remembers the caps in f
 from __future__ import annotations
 
 import logging
+import math
 import threading
 import time
 from collections.abc import Collection, Sequence
@@ -30,7 +31,10 @@ def cap_problem(cap: object, a_min: float, a_max: float, max_vcpus: int) -> str 
 
     A Xen cap is an integer percent of one pCPU; 0 means "uncapped" and xl parses -c with
     strtol, so anything but a positive int inside [a_min, a_max] and 100 * max_vcpus is refused.
+    A non-finite allocation (to_cap passes it through) is refused: the cap in force stays.
     """
+    if isinstance(cap, float) and not math.isfinite(cap):
+        return f"allocation {cap!r} is not finite: the cap in force stays"
     if isinstance(cap, bool) or not isinstance(cap, int):
         return f"cap {cap!r} is not an integer"
     if cap <= 0:
@@ -42,8 +46,14 @@ def cap_problem(cap: object, a_min: float, a_max: float, max_vcpus: int) -> str 
     return None
 
 
-def to_cap(allocation_pct: float, a_min: float, a_max: float) -> int:
-    """Round an allocation to the integer cap Xen takes, staying inside [a_min, a_max]."""
+def to_cap(allocation_pct: float, a_min: float, a_max: float) -> int | float:
+    """Round an allocation to the integer cap Xen takes, staying inside [a_min, a_max].
+
+    A NaN or infinite allocation becomes NaN (never cast: int() would raise; NaN, unlike
+    inf, survives min() with the vCPU limit), for cap_problem to refuse: only that
+    domain's write is skipped."""
+    if not math.isfinite(allocation_pct):
+        return math.nan
     lo, hi = int(np.ceil(a_min)), int(np.floor(a_max))
     return int(min(max(round(allocation_pct), lo), hi))
 

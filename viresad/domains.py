@@ -4,11 +4,16 @@ Each poll tells which domains exist; a domain is tracked by name and controlled 
 is the same instance (DomainRef: a reboot keeps the name, not the domid). Samples are
 added up per domain until the interval ends; throttling counters are kept as last read,
 and turned into a per-interval throttled share at each control step.
+
+Samples are checked here, at the boundary, one domain at a time (`sample_problem`): a
+value that is not finite, negative, or above what the domain's vCPUs can use is dropped
+and reported, so one guest's absurd reading never reaches the filters nor another guest.
 """
 
 from __future__ import annotations
 
 import logging
+import math
 from collections.abc import Collection, Sequence
 from dataclasses import dataclass
 
@@ -22,14 +27,41 @@ DOM0_ID = 0
 # xl names a domain being received `NAME--incoming` (renamed to NAME when done) and the
 # sender `NAME--migratedaway`: neither is a stable identity to cap.
 MIGRATION_SUFFIXES = ("--incoming", "--migratedaway")
+# A usage sample may exceed 100 x vCPUs by this share of it: xentop (and the cgroup and
+# fake backends) divide CPU time by a wall-clock period measured separately, so a late or
+# early frame reads a little high (1.05 x for a 50 ms jitter at 1 s periods). 10 % keeps
+# those and still drops a value no guest can have used.
+USAGE_TOLERANCE = 0.10
+
+
+def sample_problem(usage_pct: float, max_vcpus: int) -> str | None:
+    """Why a usage sample is not taken (the reason label), or None when it is plausible."""
+    if not math.isfinite(usage_pct):
+        return "not_finite"
+    if usage_pct < 0.0:
+        return "negative"
+    if usage_pct > 100.0 * max(max_vcpus, 1) * (1.0 + USAGE_TOLERANCE):
+        return "above_vcpus"
+    return None
+
+
+@dataclass(frozen=True)
+class Rejected:
+    """One usage sample dropped at the boundary."""
+
+    ref: DomainRef
+    usage_pct: float
+    reason: str  # not_finite, negative, above_vcpus
 
 
 @dataclass(frozen=True)
 class Observed:
-    """What one poll changed: the usage samples taken, the domains forgotten."""
+    """What one poll changed: the usage samples taken, the domains forgotten, the samples
+    dropped as implausible."""
 
     samples: int
     forgotten: tuple[DomainInfo, ...]
+    rejected: tuple[Rejected, ...] = ()
 
 
 @dataclass(frozen=True, eq=False)
@@ -77,18 +109,23 @@ class DomainTracker:
         """Track the domains of one poll, then add its samples to the running interval."""
         forgotten = self._track(poll.domains)
         n = 0
+        rejected: list[Rejected] = []
         for frame in poll.frames:
             for ref, usage in frame.usage_pct:
                 if self._is_current(ref):
+                    reason = sample_problem(usage, self._identity[ref.name].max_vcpus)
+                    if reason is not None:
+                        rejected.append(Rejected(ref, usage, reason))
+                        continue
                     self._sum[ref.name] = self._sum.get(ref.name, 0.0) + usage
                     self._count[ref.name] = self._count.get(ref.name, 0) + 1
                     n += 1
             for ref, rt in frame.response_time_s:
-                if self._is_current(ref):
+                if self._is_current(ref) and math.isfinite(rt):
                     self._rt_sum[ref.name] = self._rt_sum.get(ref.name, 0.0) + rt
                     self._rt_count[ref.name] = self._rt_count.get(ref.name, 0) + 1
         self._throttling.update((r, t) for r, t in poll.throttling if self._is_current(r))
-        return Observed(n, forgotten)
+        return Observed(n, forgotten, tuple(rejected))
 
     def _is_current(self, ref: DomainRef) -> bool:
         info = self._identity.get(ref.name)

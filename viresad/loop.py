@@ -95,6 +95,13 @@ class ControlLoop:
             observed = self._domains.observe(poll)
             self._forget(observed.forgotten)
             self.metrics.samples.inc(observed.samples)
+            for bad in observed.rejected:  # that domain's sample only; the others count
+                self.metrics.samples_rejected.labels(bad.reason).inc()
+                self._errors.rate_limited(
+                    "sample",
+                    "rejected",
+                    f"{bad.ref.name}: usage sample {bad.usage_pct!r} % dropped ({bad.reason})",
+                )
         self.metrics.subsystem("poll", ok, time.perf_counter() - t0)
 
     def _forget(self, infos: Sequence[DomainInfo]) -> None:

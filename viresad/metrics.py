@@ -178,6 +178,13 @@ class Metrics:
         self.samples = Counter(
             "viresad_samples", "Per-domain CPU samples received from the backend.", registry=r
         )
+        self.samples_rejected = Counter(
+            "viresad_samples_rejected",
+            "Per-domain CPU samples dropped at the boundary, by reason (not_finite, "
+            "negative, above_vcpus).",
+            ["reason"],
+            registry=r,
+        )
         self.intervals = Counter("viresad_control_intervals", "Control steps run.", registry=r)
         self.cap_writes = Counter(
             "viresad_cap_writes",

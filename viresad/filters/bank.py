@@ -9,6 +9,11 @@ One call per control interval follows Algorithm 1 for every domain at once:
 Before the first interval: x = x0, P = P0, x(1|0) = x0, P(1|0) = P0 + W0, a(1) from x0.
 Domains with `filter: adaptive` run their predictor through the same steps, with the
 saturation, censoring, V estimate, headroom and move limits of adaptive.py around them.
+
+NaN-proof per domain: a domain whose usage is not finite is not stepped (it keeps its
+state and allocation), and a SISO domain whose new state or allocation is not finite (a
+float overflow) starts over and reports NaN as its allocation, which the cap path refuses
+(the cap in force stays). Rows are independent, so no other domain is touched.
 """
 
 from __future__ import annotations
@@ -238,6 +243,13 @@ class SisoBank:
 
         self.x_prior[s], self.p_prior[s], self.p_post[s] = prediction, p_next, p_post
         self.alloc[s] = alloc
+        broken = ~(np.isfinite(prediction) & np.isfinite(p_next) & np.isfinite(alloc))
+        if broken.any():  # an overflow: that domain starts over, its allocation unusable
+            rows = np.arange(self.capacity)[s][broken]
+            for slot in rows:
+                self.reset(int(slot))
+            alloc = alloc.copy()
+            alloc[broken] = np.nan
         return StepResult(in_force, prediction, alloc, gain, c.copy(), adapt.saturated)
 
     def _adaptive_steps(
@@ -455,7 +467,10 @@ class DomainBank:
         usage = np.asarray(usage, dtype=float)
         siso_idx: list[int] = []
         grouped: dict[str, dict[int, int]] = {}
+        finite = np.isfinite(usage)
         for i, name in enumerate(names):
+            if not finite[i]:  # not stepped: its state and allocation stay as they were
+                continue
             self._ensure(name)
             if name in self._group_of:
                 g, pos = self._group_of[name]
@@ -474,7 +489,11 @@ class DomainBank:
             if len(positions) < group.n:
                 continue
             idx = np.asarray([positions[j] for j in range(group.n)], dtype=np.int64)
-            parts.append((idx, group.step(usage[idx])))
+            result = group.step(usage[idx])
+            if not (np.isfinite(result.allocation).all() and np.isfinite(group.p_prior).all()):
+                group.reset()  # an overflow: the group starts over, its allocations unusable
+                result.allocation[:] = np.nan
+            parts.append((idx, result))
         if not parts:
             return BankStep.empty()
         idx = np.concatenate([i for i, _ in parts])
