@@ -15,6 +15,7 @@ rules that hold for the selected backend.
 from __future__ import annotations
 
 import math
+import os
 from collections.abc import Mapping
 from dataclasses import dataclass, field, fields, is_dataclass, replace
 from pathlib import Path
@@ -100,6 +101,17 @@ class Config:
         choices=ON_EXIT,
     )
     log_level: str = setting("info", "Least severe log messages written.", choices=LOG_LEVELS)
+    state_file: str = setting(
+        "/var/lib/viresad/state.json",
+        "Absolute path of the file keeping each domain's cap from before viresad across "
+        'crashes (for on_exit and `viresad restore`); "" keeps it in memory only.',
+        restart=True,
+    )
+    respect_manual_caps: bool = setting(
+        False,
+        "A cap someone else changed after viresad's write wins: that domain is left alone "
+        "until viresad restarts (else viresad writes its own cap again).",
+    )
 
     def __post_init__(self) -> None:
         # Every registered backend has its section, in registry order: defaults fill in
@@ -441,6 +453,9 @@ def build(data: Any, source: str, marks: dict[Path_, tuple[int, int]] | None = N
             chk.err(("metrics", "listen"), f'must be HOST:PORT or "", got {listen!r}')
         out["metrics"] = MetricsConfig(**vals)
 
+    if out.get("state_file") and not os.path.isabs(out["state_file"]):
+        chk.err(("state_file",), f'must be an absolute path or "", got {out["state_file"]!r}')
+        del out["state_file"]
     config = Config(**{k: v for k, v in out.items() if v is not None})
     validate = backends.get(config.backend).validate
     if validate is not None:
