@@ -25,6 +25,7 @@ from viresad.backends.xen_tools import (
     parse_cpupool_list,
     parse_sched_list,
     parse_xl_list,
+    parse_xl_listing,
     wrong_scheduler_error,
 )
 
@@ -331,7 +332,9 @@ def test_xl_list_malformed_rows() -> None:
         assert info.value.line_no == 3, bad
         assert info.value.line == bad
     with pytest.raises(XenParseError, match="duplicate domid"):
-        parse_xl_list("\n".join([header, dom0, dom0]))
+        parse_xl_list("\n".join([header, dom0, dom0]) + "\n")
+    with pytest.raises(XenParseError, match="truncated output"):
+        parse_xl_list("\n".join([header, guest, dom0]))  # xl always ends its last row
     with pytest.raises(XenParseError, match="missing Cpupool"):
         parse_xl_list(header + "         Cpupool\n" + dom0 + "\n")
 
@@ -648,3 +651,28 @@ def test_mock_helpers(tmp_path: Path) -> None:
     assert mockxen.c_strtol_int("99999999999999999999") == -1  # LONG_MAX -> (int)-1
     assert mockxen.c_strtol_int("-99999999999999999999") == 0  # LONG_MIN -> (int)0
     assert sys.executable  # the mocks run under /usr/bin/env python3
+
+
+def test_one_bad_xl_list_row_is_skipped_and_the_others_are_kept() -> None:
+    text, _ = capture("cap-credit.txt", "xl list | cat -A")
+    header, dom0, guest = text.splitlines()
+    # a domain named "web\nevil" (xl prints names verbatim) between two good rows
+    odd = "web\nevil".ljust(40) + "     7   512     1     -b----       3.0"
+    listing = parse_xl_listing("\n".join([header, dom0, odd, guest]) + "\n")
+    assert [e.line_no for e in listing.bad_rows] == [3]
+    assert "malformed" in listing.bad_rows[0].reason
+    doms = {d.domid: d for d in listing.domains}
+    assert set(doms) == {0, 7, next(d.domid for d in parse_xl_list(header + "\n" + guest + "\n"))}
+    assert doms[7].name == "evil" and not doms[7].name_known  # a fragment: never acted on
+    assert all(d.name_known for i, d in doms.items() if i != 7)
+
+
+def test_a_duplicated_domid_costs_both_rows_their_name_not_the_listing() -> None:
+    text, _ = capture("cap-credit.txt", "xl list | cat -A")
+    header, dom0, guest = text.splitlines()
+    listing = parse_xl_listing("\n".join([header, dom0, guest, guest]) + "\n")
+    assert [e.reason for e in listing.bad_rows] == [
+        "duplicate domid " + str(listing.domains[1].domid)
+    ]
+    known = {d.domid: d.name_known for d in listing.domains}
+    assert known[0] and list(known.values()).count(False) == 1

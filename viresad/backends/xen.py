@@ -45,7 +45,7 @@ from .xen_tools import (
     XlDomain,
     parse_cpupool_list,
     parse_sched_list,
-    parse_xl_list,
+    parse_xl_listing,
     wrong_scheduler_error,
 )
 
@@ -449,9 +449,21 @@ class XenBackend:
         argv = [self._xl, "list", "-c"]
         out = self._run("list", argv)
         try:
-            doms = parse_xl_list(out.stdout)
+            listing = parse_xl_listing(out.stdout)
         except XenParseError as exc:
             raise self._parse_error("list", argv, exc, out.stderr) from None
+        if listing.bad_rows:  # skipped and counted; every other domain stays controlled
+            self._counters["xl_list_bad_rows"] += len(listing.bad_rows)
+            detail = "; ".join(str(e) for e in listing.bad_rows[:3])
+            self._record(
+                BackendError(
+                    "list",
+                    "bad_row",
+                    f"{len(listing.bad_rows)} `xl list` row(s) skipped: {detail}",
+                    tuple(argv),
+                )
+            )
+        doms = listing.domains
         holders: collections.Counter[str] = collections.Counter(
             d.name for d in doms if d.name_known
         )

@@ -14,7 +14,7 @@ tools/xentop/xentop.c), summarised in docs/xen-tools.md. Two rules hold everywhe
 from __future__ import annotations
 
 import re
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 __all__ = [
     "NULL_NAME",
@@ -25,9 +25,11 @@ __all__ = [
     "XentopParser",
     "XentopRow",
     "XlDomain",
+    "XlListing",
     "parse_cpupool_list",
     "parse_sched_list",
     "parse_xl_list",
+    "parse_xl_listing",
     "wrong_scheduler_error",
 ]
 
@@ -164,8 +166,31 @@ def _is_null_name(name: str) -> bool:
     return name == NULL_NAME or name == ""
 
 
+@dataclass(frozen=True)
+class XlListing:
+    """`xl list [-c]` as parsed row by row: the domains, and the rows that were skipped."""
+
+    domains: tuple[XlDomain, ...]
+    bad_rows: tuple[XenParseError, ...] = ()
+
+
 def parse_xl_list(text: str) -> list[XlDomain]:
-    """Parse `xl list` or `xl list -c` (detected from the header)."""
+    """Parse `xl list` or `xl list -c` (detected from the header); any bad row raises."""
+    listing = parse_xl_listing(text)
+    if listing.bad_rows:
+        raise listing.bad_rows[0]
+    return list(listing.domains)
+
+
+def parse_xl_listing(text: str) -> XlListing:
+    """Parse `xl list [-c]` row by row: a row that does not parse is skipped and returned
+    in `bad_rows`, the others still count (one odd name must not hide every domain).
+
+    A name containing a newline prints as several lines: the first fragments are malformed
+    rows and the last one parses, under a fragment of the name. So the row right after a
+    malformed one is kept with `name_known=False` (its domid exists; it is never acted on),
+    and two rows of one domid both lose their name. Whole-listing problems raise: a missing
+    header, and output cut mid-row (no final newline: the table is truncated)."""
     lines = _lines(text)
     start = 0
     while start < len(lines) and not lines[start].strip():
@@ -180,40 +205,57 @@ def parse_xl_list(text: str) -> list[XlDomain]:
     else:
         raise XenParseError(start + 1, lines[start], "not an `xl list` header")
     out: list[XlDomain] = []
-    seen: set[int] = set()
+    bad: list[XenParseError] = []
+    first_line: dict[int, int] = {}  # domid -> its row's index in out
+    after_bad = False
     for idx in range(start + 1, len(lines)):
         line = lines[idx]
         if not line.strip():
             continue
-        fields = _split_xl_row(line, with_pool)
-        if fields is None:
-            raise XenParseError(idx + 1, line, "malformed `xl list` row")
-        name, domid_s, mem_s, vcpus_s, state, time_text, pool_text = fields
-        if with_pool:
-            if not pool_text:
-                raise XenParseError(idx + 1, line, "missing Cpupool column")
-            pool: str | None = pool_text
-        else:
-            if pool_text:
-                raise XenParseError(idx + 1, line, "unexpected extra column")
-            pool = None
-        domid = int(domid_s)
-        if domid in seen:
-            raise XenParseError(idx + 1, line, f"duplicate domid {domid}")
-        seen.add(domid)
-        out.append(
-            XlDomain(
-                name=name,
-                domid=domid,
-                mem_mib=int(mem_s),
-                vcpus=int(vcpus_s),
-                state=state,
-                time_s=float(time_text),
-                cpupool=pool,
-                name_known=not _is_null_name(name),
-            )
-        )
-    return out
+        problem, dom = _xl_row(line, with_pool)
+        if idx == len(lines) - 1 and not text.endswith("\n"):
+            raise XenParseError(idx + 1, line, "truncated output (last row cut)")
+        if dom is None:
+            bad.append(XenParseError(idx + 1, line, problem))
+            after_bad = True
+            continue
+        if after_bad:  # maybe the tail of a name with a newline: never trust its name
+            dom = replace(dom, name_known=False)
+            after_bad = False
+        if dom.domid in first_line:
+            bad.append(XenParseError(idx + 1, line, f"duplicate domid {dom.domid}"))
+            i = first_line[dom.domid]
+            out[i] = replace(out[i], name_known=False)
+            continue
+        first_line[dom.domid] = len(out)
+        out.append(dom)
+    return XlListing(tuple(out), tuple(bad))
+
+
+def _xl_row(line: str, with_pool: bool) -> tuple[str, XlDomain | None]:
+    """One `xl list [-c]` row: ("", the domain), or (what is wrong, None)."""
+    fields = _split_xl_row(line, with_pool)
+    if fields is None:
+        return "malformed `xl list` row", None
+    name, domid_s, mem_s, vcpus_s, state, time_text, pool_text = fields
+    if with_pool:
+        if not pool_text:
+            return "missing Cpupool column", None
+        pool: str | None = pool_text
+    else:
+        if pool_text:
+            return "unexpected extra column", None
+        pool = None
+    return "", XlDomain(
+        name=name,
+        domid=int(domid_s),
+        mem_mib=int(mem_s),
+        vcpus=int(vcpus_s),
+        state=state,
+        time_s=float(time_text),
+        cpupool=pool,
+        name_known=not _is_null_name(name),
+    )
 
 
 def _split_xl_row(line: str, with_pool: bool) -> tuple[str, ...] | None:
