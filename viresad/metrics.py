@@ -21,7 +21,6 @@ from prometheus_client import (
     Counter,
     Gauge,
     Histogram,
-    disable_created_metrics,
 )
 from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily
 from prometheus_client.registry import Collector
@@ -30,6 +29,15 @@ from viresad import __version__
 
 if TYPE_CHECKING:
     from viresad.backends.base import BackendError
+
+try:
+    from prometheus_client import disable_created_metrics
+except ImportError:  # prometheus-client < 0.17 (Debian 12 ships 0.16): the same switch, by hand
+    import prometheus_client.metrics as _client_metrics
+
+    def disable_created_metrics() -> None:
+        _client_metrics._use_created = False
+
 
 log = logging.getLogger(__name__)
 
