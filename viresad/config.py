@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import math
 import os
+import stat
 from collections.abc import Mapping
 from dataclasses import dataclass, field, fields, is_dataclass, replace
 from pathlib import Path
@@ -26,7 +27,7 @@ import yaml
 
 from viresad import backends
 from viresad.declare import check, declaration, setting
-from viresad.params import FilterParams, GroupSpec, group_params
+from viresad.params import MAX_ALLOCATION_PCT, FilterParams, GroupSpec, group_params
 
 ON_EXIT = ("leave", "restore", "uncap")
 LOG_LEVELS = ("debug", "info", "warning", "error")
@@ -71,14 +72,14 @@ class Config:
         factory=lambda: MappingProxyType({}),
     )
     sample_period: float = setting(
-        1.0, "Seconds between CPU samples.", unit="s", minimum=0, min_open=True, restart=True
+        1.0, "Seconds between CPU samples.", unit="s", minimum=0.001, maximum=3600, restart=True
     )
     interval: float = setting(
         5.0,
         "Seconds per control interval (a whole multiple of sample_period).",
         unit="s",
-        minimum=0,
-        min_open=True,
+        minimum=0.001,
+        maximum=86400,
         restart=True,
     )
     controller: FilterParams = field(default_factory=FilterParams)
@@ -93,6 +94,7 @@ class Config:
         "Skip a cap write that moves the cap by less than this; 1 writes every change.",
         unit="% of one pCPU",
         minimum=1,
+        maximum=MAX_ALLOCATION_PCT,
     )
     metrics: MetricsConfig = field(default_factory=MetricsConfig)
     on_exit: str = setting(
@@ -158,12 +160,38 @@ class Config:
 Path_ = tuple[str, ...]
 
 
+# What the loader reads at most: a host's file is a few KiB. Past these a file is refused
+# at once, before it can cost seconds or memory (a 50 MB file, a billion-laughs document).
+MAX_CONFIG_BYTES = 1 << 20
+MAX_DEPTH = 32  # nesting of mappings and lists (the deepest key today is 5 levels down)
+MAX_NODES = 100_000  # values after alias expansion (a 1 MB file without aliases has fewer)
+
+
+class _Limit(yaml.MarkedYAMLError):
+    """A document beyond MAX_DEPTH or MAX_NODES (reported like a YAML error, with a mark)."""
+
+
 class _Loader(yaml.SafeLoader):
-    pass
+    """PyYAML's safe loader, refusing documents nested deeper than MAX_DEPTH."""
+
+    def __init__(self, stream: str) -> None:
+        super().__init__(stream)
+        self._depth = 0
+
+    def compose_node(self, parent: Any, index: Any) -> Any:
+        self._depth += 1
+        try:
+            if self._depth > MAX_DEPTH:
+                mark = self.peek_event().start_mark
+                raise _Limit(problem=f"nested deeper than {MAX_DEPTH} levels", problem_mark=mark)
+            return super().compose_node(parent, index)
+        finally:
+            self._depth -= 1
 
 
 def _compose(text: str, source: str) -> tuple[Any, dict[Path_, tuple[int, int]], list[str]]:
-    """Parse YAML into plain data plus the (line, column) of every key path."""
+    """Parse YAML into plain data plus the (line, column) of every key path. Aliases are
+    expanded against a budget (MAX_NODES values, MAX_DEPTH levels: a cycle ends there too)."""
     marks: dict[Path_, tuple[int, int]] = {}
     problems: list[str] = []
     loader = _Loader(text)
@@ -173,31 +201,67 @@ def _compose(text: str, source: str) -> tuple[Any, dict[Path_, tuple[int, int]],
         loader.dispose()
     if node is None:
         return None, marks, problems
+    visited = 0
 
-    def convert(n: yaml.Node, path: Path_) -> Any:
+    def scalar(n: yaml.Node) -> Any:
+        try:
+            return loader.construct_object(n)
+        except yaml.YAMLError:
+            raise
+        except (ValueError, TypeError, OverflowError, ArithmeticError) as exc:
+            # e.g. a timestamp 2020-13-45, `!!int` of a word, 5000 digits: not a value
+            raise yaml.constructor.ConstructorError(
+                problem=f"cannot read the value {n.value!r:.60}: {exc}", problem_mark=n.start_mark
+            ) from None
+
+    def convert(n: yaml.Node, path: Path_, depth: int) -> Any:
+        nonlocal visited
+        visited += 1
+        if visited > MAX_NODES:
+            raise _Limit(
+                problem=f"more than {MAX_NODES} values (after alias expansion)",
+                problem_mark=n.start_mark,
+            )
+        if depth > MAX_DEPTH:
+            raise _Limit(
+                problem=f"nested deeper than {MAX_DEPTH} levels (after alias expansion)",
+                problem_mark=n.start_mark,
+            )
         marks.setdefault(path, (n.start_mark.line + 1, n.start_mark.column + 1))
         if isinstance(n, yaml.MappingNode):
             out: dict[str, Any] = {}
             for key_node, value_node in n.value:
-                key = loader.construct_object(key_node)
-                key_s = str(key)
+                if not isinstance(key_node, yaml.ScalarNode):
+                    raise yaml.constructor.ConstructorError(
+                        problem="a key must be a plain value, not a mapping or a list",
+                        problem_mark=key_node.start_mark,
+                    )
+                key_s = str(scalar(key_node))
                 kp = (*path, key_s)
                 here = (key_node.start_mark.line + 1, key_node.start_mark.column + 1)
                 if key_s in out:
                     first = marks[kp]
                     problems.append(
-                        f"{source}:{here[0]}:{here[1]}: {'.'.join(kp)}: duplicate key "
+                        f"{source}:{here[0]}:{here[1]}: {_key_text(kp)}: duplicate key "
                         f"(first at line {first[0]})"
                     )
                     continue
                 marks[kp] = here
-                out[key_s] = convert(value_node, kp)
+                out[key_s] = convert(value_node, kp, depth + 1)
             return out
         if isinstance(n, yaml.SequenceNode):
-            return [convert(item, (*path, str(i))) for i, item in enumerate(n.value)]
-        return loader.construct_object(n)
+            return [convert(item, (*path, str(i)), depth + 1) for i, item in enumerate(n.value)]
+        return scalar(n)
 
-    return convert(node, ()), marks, problems
+    return convert(node, (), 1), marks, problems
+
+
+def _key_text(path: Path_) -> str:
+    """A key path as printed in a problem: dotted, one line (odd characters escaped)."""
+    if not path:
+        return "(top level)"
+    key = ".".join(path)
+    return key if key.isprintable() else ascii(key)[1:-1]
 
 
 # --- validation ----------------------------------------------------------------------------
@@ -217,8 +281,7 @@ class Check:
         while p and p not in self.marks:
             p = p[:-1]
         line, col = self.marks.get(p, (1, 1)) if p else (1, 1)
-        key = ".".join(path) if path else "(top level)"
-        self.problems.append(f"{self.source}:{line}:{col}: {key}: {message}")
+        self.problems.append(f"{self.source}:{line}:{col}: {_key_text(path)}: {message}")
 
     def mapping(self, value: Any, path: Path_, allowed: tuple[str, ...]) -> dict[str, Any]:
         if value is None:
@@ -233,15 +296,21 @@ class Check:
 
     def typed(self, value: Any, path: Path_, kind: str) -> Any:
         """Return the value if it has the kind ('int', 'float', 'bool', 'str'), else None."""
+        raw = value
         ok = {
             "bool": isinstance(value, bool),
             "int": isinstance(value, int) and not isinstance(value, bool),
             "float": isinstance(value, int | float) and not isinstance(value, bool),
             "str": isinstance(value, str),
         }[kind]
-        if ok and kind == "float" and not math.isfinite(value):
-            self.err(path, f"must be a finite number, got {value!r}")
-            return None
+        if ok and kind == "float":
+            try:
+                value = float(value)  # an int of 400 digits does not fit a float
+            except OverflowError:
+                value = math.inf
+            if not math.isfinite(value):
+                self.err(path, f"must be a finite number, got {_short(raw)}")
+                return None
         if ok:
             return float(value) if kind == "float" else value
         hint = ""
@@ -253,7 +322,7 @@ class Check:
             "float": "a number",
             "str": "a string",
         }
-        self.err(path, f"must be {names[kind]}, got {_kind(value)} {value!r}{hint}")
+        self.err(path, f"must be {names[kind]}, got {_kind(value)} {_short(value)}{hint}")
         return None
 
     def choice(self, value: Any, path: Path_, options: tuple[str, ...]) -> Any:
@@ -335,11 +404,21 @@ def _kind(value: Any) -> str:
 
 
 def _looks_numeric(text: str) -> bool:
+    if not text.isascii():  # float() takes other scripts' digits; YAML never does
+        return False
     try:
         float(text)
     except ValueError:
         return False
     return True
+
+
+def _short(value: Any, limit: int = 60) -> str:
+    """repr() of a value for a problem, cut to `limit` characters (a number of 400 digits)."""
+    if isinstance(value, int) and not isinstance(value, bool) and abs(value) > 10**limit:
+        return f"an integer of {len(str(abs(value)))} digits"
+    text = repr(value)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 FILTER_KEYS = tuple(f.name for f in fields(FilterParams))
@@ -501,32 +580,100 @@ def apply_reload(running: Config, new: Config) -> tuple[Config, tuple[str, ...]]
 
 def _valid_listen(listen: str) -> bool:
     host, sep, port = listen.rpartition(":")
-    return bool(sep and host) and port.isdigit() and 0 <= int(port) <= 65535
+    digits = port.isascii() and port.isdigit() and len(port) <= 5  # not "²" nor "٣"
+    return bool(sep and host) and digits and 0 <= int(port) <= 65535 and host.isprintable()
+
+
+def _read(path: str | Path, source: str) -> str:
+    """The text of a config file: a regular file of at most MAX_CONFIG_BYTES, UTF-8.
+
+    A FIFO or a device is refused from its stat, before any open (opening a FIFO for
+    reading blocks until a writer comes); the open is non-blocking and the file checked
+    again, so one swapped in between is refused too. Only MAX_CONFIG_BYTES + 1 are read."""
+    try:
+        st = os.stat(path)
+    except FileNotFoundError:
+        raise ConfigError([f"{source}: no such file"]) from None
+    except (OSError, ValueError) as exc:
+        raise ConfigError([f"{source}: cannot read: {exc}"]) from None
+    _check_stat(st, source)
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | os.O_NOCTTY | os.O_CLOEXEC)
+    except OSError as exc:
+        raise ConfigError([f"{source}: cannot read: {exc}"]) from None
+    try:
+        _check_stat(os.fstat(fd), source)
+        chunks, size = [], 0
+        while size <= MAX_CONFIG_BYTES:
+            chunk = os.read(fd, MAX_CONFIG_BYTES + 1 - size)
+            if not chunk:
+                break
+            chunks.append(chunk)
+            size += len(chunk)
+    except OSError as exc:
+        raise ConfigError([f"{source}: cannot read: {exc}"]) from None
+    finally:
+        os.close(fd)
+    data = b"".join(chunks)
+    if len(data) > MAX_CONFIG_BYTES:
+        raise ConfigError([f"{source}: larger than {MAX_CONFIG_BYTES} bytes: not a config file"])
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        line = data[: exc.start].count(b"\n") + 1
+        col = exc.start - (data.rfind(b"\n", 0, exc.start) + 1) + 1
+        raise ConfigError(
+            [f"{source}:{line}:{col}: not valid YAML: not UTF-8 (byte {data[exc.start]:#04x})"]
+        ) from None
+
+
+def _check_stat(st: os.stat_result, source: str) -> None:
+    if not stat.S_ISREG(st.st_mode):
+        kind = {
+            stat.S_IFIFO: "a FIFO",
+            stat.S_IFCHR: "a character device",
+            stat.S_IFBLK: "a block device",
+            stat.S_IFSOCK: "a socket",
+            stat.S_IFDIR: "a directory",
+        }.get(stat.S_IFMT(st.st_mode), "not a file")
+        raise ConfigError([f"{source}: is {kind}, not a regular file"])
+    if st.st_size > MAX_CONFIG_BYTES:
+        raise ConfigError(
+            [f"{source}: {st.st_size} bytes, larger than {MAX_CONFIG_BYTES}: not a config file"]
+        )
 
 
 def load(path: str | Path) -> Config:
-    """Read and validate a config file; raises ConfigError (nothing is half-applied)."""
+    """Read and validate a config file; raises ConfigError (nothing is half-applied).
+
+    Every problem is `file:line:col: key: what` or, for the whole file, `file: what`; any
+    other exception of the validator is reported as a ConfigError too (never a traceback
+    for --check, never the end of the daemon on a reload)."""
     source = str(path)
-    try:
-        text = Path(path).read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise ConfigError([f"{source}: no such file"]) from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ConfigError([f"{source}: cannot read: {exc}"]) from None
+    text = _read(path, source)
     try:
         data, marks, problems = _compose(text, source)
     except yaml.MarkedYAMLError as exc:
         mark = exc.problem_mark or exc.context_mark
         where = f"{source}:{mark.line + 1}:{mark.column + 1}" if mark else source
-        raise ConfigError([f"{where}: not valid YAML: {exc.problem or exc}"]) from None
-    except yaml.YAMLError as exc:
-        raise ConfigError([f"{source}: not valid YAML: {exc}"]) from None
+        what = _one_line(exc.problem or str(exc))
+        raise ConfigError([f"{where}: not valid YAML: {what}"]) from None
+    except yaml.YAMLError as exc:  # the reader's: a control character, with its position
+        raise ConfigError([f"{source}: not valid YAML: {_one_line(str(exc))}"]) from None
+    except RecursionError:
+        raise ConfigError([f"{source}: not valid YAML: nested too deeply"]) from None
     if data is None:
         raise ConfigError([f"{source}: empty configuration (expected a YAML mapping)"])
     try:
         config = build(data, source, marks)
     except ConfigError as exc:
         raise ConfigError(problems + exc.problems) from None
+    except Exception as exc:  # a validator bug: still one clear line, never a traceback
+        raise ConfigError([f"{source}: cannot validate: {_one_line(repr(exc))}"]) from exc
     if problems:
         raise ConfigError(problems)
     return config
+
+
+def _one_line(text: str) -> str:
+    return " ".join(text.split())[:300]

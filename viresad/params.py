@@ -24,8 +24,14 @@ ADAPTIVE_IN_GROUP = (
     "adaptive is per domain (SISO) only; give a MIMO group one of the paper's filters"
 )
 
-_POSITIVE: dict[str, Any] = {"minimum": 0.0, "min_open": True}
 _SHARE: dict[str, Any] = {"minimum": 0.0, "maximum": 1.0, "min_open": True}
+# Upper bounds: far above any host, low enough that nothing later overflows a float or an
+# allocation (a variance is squared at most once; a window is an array column per domain).
+MAX_ALLOCATION_PCT = 100.0 * 4096  # 4096 vCPUs, Xen's most for one domain
+MAX_VARIANCE = 1e9  # %^2: a standard deviation of 31623 %; its square stays far from inf
+MAX_WINDOW = 1000  # intervals: 83 minutes at 5 s
+_VARIANCE: dict[str, Any] = {"minimum": 0.0, "maximum": MAX_VARIANCE, "min_open": True}
+_PCT: dict[str, Any] = {"minimum": 0.0, "maximum": MAX_ALLOCATION_PCT, "min_open": True}
 
 
 @dataclass(frozen=True)
@@ -42,31 +48,42 @@ class FilterParams:
         "the paper's filter that predicts usage, or adaptive (viresad's own)",
         choices=FILTERS,
     )
-    p0: float = setting(10.0, "initial error covariance P(0|0)", unit="%^2", **_POSITIVE)
+    p0: float = setting(10.0, "initial error covariance P(0|0)", unit="%^2", **_VARIANCE)
     w0: float = setting(
-        4.0, "process noise W used until `window` differences exist", unit="%^2", minimum=0.0
+        4.0,
+        "process noise W used until `window` differences exist",
+        unit="%^2",
+        minimum=0.0,
+        maximum=MAX_VARIANCE,
     )
-    v: float = setting(1.0, "measurement noise V", unit="%^2", **_POSITIVE)
+    v: float = setting(1.0, "measurement noise V", unit="%^2", **_VARIANCE)
     window: int = setting(
-        5, "T, the length of the process-noise sliding window", unit="intervals", minimum=2
+        5,
+        "T, the length of the process-noise sliding window",
+        unit="intervals",
+        minimum=2,
+        maximum=MAX_WINDOW,
     )
     theta: float = setting(
-        0.7, "H-infinity bound (J < 1/theta); < 1/v when hinf predicts", minimum=0.0
+        0.7, "H-infinity bound (J < 1/theta); < 1/v when hinf predicts", minimum=0.0, maximum=1e6
     )
-    sigma: float = setting(100.0, "MCC-KF Gaussian kernel size", unit="%", **_POSITIVE)
+    sigma: float = setting(
+        100.0, "MCC-KF Gaussian kernel size", unit="%", minimum=0.0, maximum=1e6, min_open=True
+    )
     c: float = setting(0.8, "allocation = prediction / c (0.8: 25 % headroom)", **_SHARE)
-    a_min: float = setting(20.0, "lowest allocation, at most a_max", unit="%", **_POSITIVE)
+    a_min: float = setting(20.0, "lowest allocation, at most a_max", unit="%", **_PCT)
     a_max: float = setting(
         100.0,
         "highest allocation (never above 100 x the domain's vCPUs either)",
         unit="%",
-        **_POSITIVE,
+        **_PCT,
     )
     x0: float | None = setting(
         None,
         "initial estimate, at most a_max; null: a_max (first cap = a_max)",
         unit="%",
         minimum=0.0,
+        maximum=MAX_ALLOCATION_PCT,
     )
     clamp_state: bool = setting(True, "keep the posterior estimate in [0, a_max]")
     floor_at_usage: bool = setting(
@@ -82,6 +99,7 @@ class FilterParams:
         "adaptive: usage differences behind the V estimate",
         unit="intervals",
         minimum=3,
+        maximum=MAX_WINDOW,
     )
     target_exceedance: float = setting(
         0.05,
@@ -95,6 +113,7 @@ class FilterParams:
         "adaptive: prediction errors behind the choice of c",
         unit="intervals",
         minimum=5,
+        maximum=MAX_WINDOW,
     )
     c_min: float = setting(
         0.5, "adaptive: most headroom, allocation <= prediction / c_min; <= c_max", **_SHARE

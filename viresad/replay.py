@@ -87,7 +87,20 @@ def replay(
         prediction[rows] = step.prediction
         allocation[rows] = step.allocation
         in_force[rows] = step.allocation_in_force
+    _check_finite(trace, filter_name, (prediction, allocation, in_force))
     return ReplayRun(filter_name, prediction, allocation, in_force)
+
+
+def _check_finite(trace: Trace, filter_name: str, columns: Sequence[np.ndarray]) -> None:
+    """Refuse a run with a NaN or infinite value: one clear line rather than a bad --out."""
+    bad = ~np.logical_and.reduce([np.isfinite(c) for c in columns])
+    if bad.any():
+        row = int(np.flatnonzero(bad)[0])
+        raise TraceError(
+            f"{trace.path}: {filter_name} computed a non-finite value for the row of domain "
+            f"{trace.domain[row]!r} at time {trace.time_s[row]:g} (usage "
+            f"{trace.usage_pct[row]:g}): the parameters or the values are too large"
+        )
 
 
 def _missing_group_member(trace: Trace, idx: np.ndarray, stepped: set[str]) -> None:
@@ -121,6 +134,7 @@ def _replay_oracle(
         in_force[rows] = allocate(y, y_before, *args)
         prediction[rows] = y_next
         allocation[rows] = allocate(y_next, y, *args)
+    _check_finite(trace, ORACLE, (prediction, allocation, in_force))
     return ReplayRun(ORACLE, prediction, allocation, in_force)
 
 

@@ -2,6 +2,10 @@
 
 One row per domain per control interval, usage in percent of one pCPU; rows may interleave
 domains. Used by `viresad replay` and by the fake backend's `trace` demand model.
+
+Numbers are plain ASCII decimals (`12`, `-3.5`, `1.5e3`): not `1_000`, `inf`, nor digits of
+other scripts, which float() would take. Usage is at most MAX_USAGE_PCT, so nothing the
+filters compute from it overflows. A UTF-8 BOM and CRLF line ends are accepted.
 """
 
 from __future__ import annotations
@@ -10,6 +14,8 @@ import csv
 import gzip
 import io
 import math
+import re
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -35,12 +41,15 @@ class Trace:
 
 
 REQUIRED = ("time", "domain", "usage")
+MAX_USAGE_PCT = 100.0 * 4096 * 1.1  # 4096 vCPUs (Xen's most), with the samples' 10 %
+_DECIMAL = re.compile(r"[+-]?(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][+-]?[0-9]+)?")
 
 
 def _open(path: Path) -> io.TextIOBase:
+    # utf-8-sig: a BOM (spreadsheets write one) is not part of the first column's name
     if path.suffix == ".gz":
-        return io.TextIOWrapper(gzip.open(path, "rb"), encoding="utf-8", newline="")
-    return open(path, encoding="utf-8", newline="")
+        return io.TextIOWrapper(gzip.open(path, "rb"), encoding="utf-8-sig", newline="")
+    return open(path, encoding="utf-8-sig", newline="")
 
 
 def read_trace(path: str | Path) -> Trace:
@@ -81,10 +90,19 @@ def read_trace(path: str | Path) -> Trace:
                 name = row[di].strip()
                 if not name:
                     raise TraceError(f"{where}:{line}: empty domain name")
+                if not name.isprintable():
+                    raise TraceError(
+                        f"{where}:{line}: domain name {name!r} has a control character"
+                    )
                 t = _number(row[ti], "time", where, line)
                 u = _number(row[ui], "usage", where, line)
                 if u < 0:
                     raise TraceError(f"{where}:{line}: negative usage {u:g}")
+                if u > MAX_USAGE_PCT:
+                    raise TraceError(
+                        f"{where}:{line}: usage {u:g} above {MAX_USAGE_PCT:g} "
+                        "(percent of one pCPU: 100 x 4096 vCPUs, + 10 %)"
+                    )
                 prev = last_time.get(name)
                 if prev is not None and t <= prev:
                     raise TraceError(
@@ -95,18 +113,26 @@ def read_trace(path: str | Path) -> Trace:
                 times.append(t)
                 names.append(name)
                 usage.append(u)
-    except (UnicodeDecodeError, gzip.BadGzipFile, EOFError, csv.Error) as exc:
-        raise TraceError(f"{where}: not a readable CSV trace: {exc}") from exc
+    except (UnicodeDecodeError, EOFError, csv.Error, zlib.error) as exc:
+        raise TraceError(f"{where}: not a readable CSV trace: {_one_line(exc)}") from exc
+    except OSError as exc:  # gzip.BadGzipFile, or a read error
+        raise TraceError(f"{where}: cannot read: {_one_line(exc)}") from exc
     if not names:
         raise TraceError(f"{where}: no data rows after the header")
     return Trace(where, np.asarray(times), tuple(names), np.asarray(usage))
 
 
+def _one_line(exc: BaseException) -> str:
+    return " ".join(str(exc).split())[:300]
+
+
 def _number(text: str, column: str, where: str, line: int) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise TraceError(f"{where}:{line}: {column} {text.strip()!r} is not a number") from None
+    stripped = text.strip()
+    if stripped.lower() in ("nan", "+nan", "-nan", "inf", "+inf", "-inf", "infinity"):
+        raise TraceError(f"{where}:{line}: {column} {stripped!r} is not a finite number")
+    if not _DECIMAL.fullmatch(stripped):
+        raise TraceError(f"{where}:{line}: {column} {stripped[:40]!r} is not a number")
+    value = float(stripped)
     if not math.isfinite(value):
         raise TraceError(f"{where}:{line}: {column} {text.strip()!r} is not a finite number")
     return value

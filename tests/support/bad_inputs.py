@@ -1,7 +1,8 @@
 """Inputs every front door must refuse: shared by the unit tests and benchmarks/reliability.py.
 
 INVALID: configurations `viresad --check` rejects (exit 2) with a message naming the file,
-line and key path. BAD_TRACES: traces `viresad replay` rejects (exit 2) naming the file.
+line and key path. BAD_TRACES: traces `viresad replay` rejects (exit 2) naming the file;
+BAD_REPLAYS the same for binary files (gzip) and flags; GOOD_TRACES what it must accept.
 """
 
 INVALID = [
@@ -12,10 +13,10 @@ INVALID = [
     ("controller:\n  c: 0\n", ["controller.c", "must be in (0, 1]"]),
     ("controller:\n  c: 1.5\n", ["controller.c", "(0, 1]"]),
     ("controller:\n  filter: hinf\n  theta: 1.0\n", ["controller.theta", "1/v"]),
-    ("controller:\n  v: 0\n", ["controller.v", "> 0"]),
-    ("controller:\n  p0: -1\n", ["controller.p0", "> 0"]),
-    ("controller:\n  sigma: 0\n", ["controller.sigma", "> 0"]),
-    ("controller:\n  window: 1\n", ["controller.window", "integer >= 2"]),
+    ("controller:\n  v: 0\n", ["controller.v", "(0, 1000000000]"]),
+    ("controller:\n  p0: -1\n", ["controller.p0", "(0, 1000000000]"]),
+    ("controller:\n  sigma: 0\n", ["controller.sigma", "(0, 1000000]"]),
+    ("controller:\n  window: 1\n", ["controller.window", "integer in [2, 1000]"]),
     ("controller:\n  window: 2.5\n", ["controller.window", "must be an integer"]),
     ("controller:\n  a_min: 80\n  a_max: 50\n", ["controller.a_min", "<= a_max"]),
     ("controller:\n  x0: 500\n", ["controller.x0", "[0, a_max"]),
@@ -34,8 +35,8 @@ INVALID = [
     ("controller:\n  saturation_growth: 0.5\n", ["controller.saturation_growth", "[1, 10]"]),
     ("controller:\n  saturation_margin: 0.5\n", ["controller.saturation_margin", "[0, 0.5)"]),
     ("controller:\n  throttle_threshold: 0\n", ["controller.throttle_threshold", "(0, 1]"]),
-    ("controller:\n  error_window: 4\n", ["controller.error_window", "integer >= 5"]),
-    ("controller:\n  v_window: 2\n", ["controller.v_window", "integer >= 3"]),
+    ("controller:\n  error_window: 4\n", ["controller.error_window", "integer in [5, 1000]"]),
+    ("controller:\n  v_window: 2\n", ["controller.v_window", "integer in [3, 1000]"]),
     ("controller:\n  estimate_v: 1\n", ["controller.estimate_v", "true or false"]),
     (
         "controller:\n  filter: adaptive\n  predictor: hinf\n  theta: 1.5\n",
@@ -46,10 +47,10 @@ INVALID = [
         ["groups.g.filter", "per domain (SISO) only"],
     ),
     ("interval: 7\nsample_period: 2\n", ["interval", "whole multiple of sample_period"]),
-    ("interval: -5\n", ["interval", "> 0"]),
+    ("interval: -5\n", ["interval", "[0.001, 86400]"]),
     ("backend: xen\nsample_period: 0.5\ninterval: 5\n", ["sample_period", "whole seconds"]),
     ("xen:\n  xl: xl\n", ["xen.xl", "absolute path"]),
-    ("xen:\n  timeout_s: 0\n", ["xen.timeout_s", "> 0"]),
+    ("xen:\n  timeout_s: 0\n", ["xen.timeout_s", "(0, 300]"]),
     ("exclude: web\n", ["exclude", "list of domain names"]),
     ("exclude: [web, web]\n", ["exclude.1", "listed twice"]),
     ("exclude: [web]\ndomains:\n  web: {c: 0.5}\n", ["domains.web", "also listed in exclude"]),
@@ -66,6 +67,26 @@ INVALID = [
     ("log_level: loud\n", ["log_level", "must be one of"]),
     ("backend: fake\nbackend: xen\n", ["2:1", "backend", "duplicate key (first at line 1)"]),
     ("controller:\n  c: 0.8\n  c: 0.9\n", ["3:3", "controller.c", "duplicate key"]),
+    # numbers that would later overflow a sleep, an allocation or a float (issue 12)
+    ("sample_period: 1.0e+300\ninterval: 1.0e+300\n", ["sample_period", "[0.001, 3600]"]),
+    ("interval: 1.0e+20\n", ["interval", "[0.001, 86400]"]),
+    ("xen:\n  timeout_s: 1.0e+30\n", ["xen.timeout_s", "(0, 300]"]),
+    ("controller:\n  window: 1000000000\n", ["controller.window", "[2, 1000]"]),
+    ("controller:\n  v_window: 100000000\n", ["controller.v_window", "[3, 1000]"]),
+    ("controller:\n  error_window: 100000000\n", ["controller.error_window", "[5, 1000]"]),
+    ("controller:\n  p0: 1.0e+300\n", ["controller.p0", "(0, 1000000000]"]),
+    ("controller:\n  w0: 1.0e+300\n", ["controller.w0", "[0, 1000000000]"]),
+    ("controller:\n  v: 1.0e+300\n", ["controller.v", "(0, 1000000000]"]),
+    ("controller:\n  a_max: 1.0e+300\n", ["controller.a_max", "(0, 409600]"]),
+    ("controller:\n  a_min: 1.0e+300\n", ["controller.a_min", "(0, 409600]"]),
+    ("controller:\n  x0: 1.0e+300\n", ["controller.x0", "[0, 409600]"]),
+    ("controller:\n  sigma: 1.0e+300\n", ["controller.sigma", "(0, 1000000]"]),
+    ("controller:\n  theta: 1.0e+300\n", ["controller.theta", "[0, 1000000]"]),
+    ("min_cap_change: 10000000000000\n", ["min_cap_change", "[1, 409600]"]),
+    ("controller:\n  p0: " + "9" * 400 + "\n", ["controller.p0", "an integer of 400 digits"]),
+    ("metrics:\n  listen: 'localhost:99999999999'\n", ["metrics.listen", "HOST:PORT"]),
+    ("metrics:\n  listen: 'localhost:\u00b2'\n", ["metrics.listen", "HOST:PORT"]),
+    ("metrics:\n  listen: 9717\n", ["metrics.listen", "must be a string"]),
     ("fake:\n  speedup: 0\n", ["fake.speedup", "> 0"]),
     ("fake:\n  domains:\n    web: {vcpus: 0}\n", ["fake.domains.web.vcpus", ">= 1"]),
     (
@@ -96,4 +117,36 @@ BAD_TRACES = [
     ("time,domain,usage\n5,a,nan\n", ":2: usage 'nan' is not a finite number"),
     ("time,domain,usage\n10,a,3\n5,a,4\n", ":3: time 5 for domain 'a' is not after"),
     ("time,domain,usage\n5,a,3,9\n", ":2: 4 fields"),
+    # issue 12: values float() would take, or that overflow the filters (NaN output)
+    ("time,domain,usage\n5,a,1e300\n", ":2: usage 1e+300 above 450560"),
+    ("time,domain,usage\n5,a,1.7e308\n", ":2: usage 1.7e+308 above"),
+    ("time,domain,usage\n5,a,1e400\n", ":2: usage '1e400' is not a finite number"),
+    ("time,domain,usage\n5,a,inf\n", ":2: usage 'inf' is not a finite number"),
+    ("time,domain,usage\n5,a,\u0663\u0665\n", ":2: usage '\u0663\u0665' is not a number"),
+    ("time,domain,usage\n\uff15,a,3\n", ":2: time '\uff15' is not a number"),
+    ("time,domain,usage\n5,a,1_000\n", ":2: usage '1_000' is not a number"),
+    ("time,domain,usage\n5,a,3\x00\n", ":2: usage '3\\x00' is not a number"),
+    ("time,domain,usage\n5,a\x00b,3\n", ":2: domain name 'a\\x00b' has a control character"),
+]
+
+# (file name, bytes, extra replay flags, expected fragment): what is not a plain text trace
+BAD_REPLAYS = [
+    ("t.csv.gz", b"\x1f\x8b\x08\x00" + bytes(range(256)) * 4, [], "not a readable CSV"),
+    ("t.csv.gz", b"\x1f\x8b\x08\x00\x00\x00\x00\x00\x00\x03+\xc9\xccMu", [], "not a"),
+    ("t.csv.gz", b"not gzip at all", [], "cannot read: Not a gzipped file"),
+    ("t.csv", b"time,domain,usage\n5,a,3\n", ["--window", "1000000000"], "--window must be"),
+    (
+        "t.csv",
+        b"time,domain,usage\n5,a,3\n",
+        ["--filter", "adaptive", "--error-window", "100000000000"],
+        "--error-window must be",
+    ),
+    ("t.csv", b"time,domain,usage\n5,a,3\n", ["--p0", "1e300"], "--p0 must be"),
+]
+
+# accepted: a UTF-8 BOM (spreadsheets write one) and CRLF line ends
+GOOD_TRACES = [
+    b"\xef\xbb\xbftime,domain,usage\n5,a,3\n10,a,4\n",
+    b"time,domain,usage\r\n5,a,3\r\n10,a,4\r\n",
+    b"\xef\xbb\xbftime,domain,usage\r\n5,a,3\r\n10,a,4\r\n",
 ]

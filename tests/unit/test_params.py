@@ -56,11 +56,11 @@ def test_declared_ranges_are_enforced_with_the_declared_wording(f):
         ({"clamp_state": 1}, "clamp_state", "must be true or false, got 1"),
         ({"filter": "psychic"}, "filter", "must be one of kalman, hinf, mcckf, last, adaptive"),
         ({"predictor": ADAPTIVE}, "predictor", "must be one of kalman, hinf, mcckf, last,"),
-        ({"window": 2.5}, "window", "must be an integer >= 2, got 2.5"),
+        ({"window": 2.5}, "window", "must be an integer in [2, 1000], got 2.5"),
         ({"window": True}, "window", "must be an integer"),
-        ({"p0": float("nan")}, "p0", "must be a finite number > 0"),
+        ({"p0": float("nan")}, "p0", "must be in (0, 1000000000], got nan"),
         ({"c": float("inf")}, "c", "must be in (0, 1], got inf"),
-        ({"sigma": "100"}, "sigma", "must be a finite number > 0"),
+        ({"sigma": "100"}, "sigma", "must be in (0, 1000000], got '100'"),
     ],
 )
 def test_wrong_types_are_refused(values, name, fragment):

@@ -9,7 +9,7 @@ import threading
 
 import numpy as np
 import pytest
-from support.bad_inputs import BAD_TRACES
+from support.bad_inputs import BAD_REPLAYS, BAD_TRACES, GOOD_TRACES
 from support.paths import DATA
 
 from viresad.cli import main
@@ -95,6 +95,47 @@ def test_malformed_trace_exits_2_and_writes_nothing(tmp_path, capsys, text, mess
     assert message in err and str(path) in err
     assert not out.exists()
     assert list(tmp_path.iterdir()) == [path]  # no temp file left either
+
+
+@pytest.mark.parametrize(("name", "data", "flags", "message"), BAD_REPLAYS)
+def test_corrupt_gzip_and_huge_flags_exit_2_in_one_line(
+    tmp_path, capsys, name, data, flags, message
+):
+    path = tmp_path / name
+    path.write_bytes(data)
+    out = tmp_path / "out.csv"
+    assert main(["replay", str(path), *flags, "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert message in err, err
+    assert err.count("\n") == 1 and err.startswith("viresad: error: ")  # one line, no traceback
+    assert not out.exists() and sorted(tmp_path.iterdir()) == [path]
+
+
+@pytest.mark.parametrize("data", GOOD_TRACES)
+def test_a_bom_and_crlf_line_ends_are_accepted(tmp_path, data):
+    for name, blob in (("t.csv", data), ("t.csv.gz", gzip.compress(data))):
+        path = tmp_path / name
+        path.write_bytes(blob)
+        trace = read_trace(path)
+        assert trace.domain == ("a", "a") and trace.usage_pct.tolist() == [3.0, 4.0]
+        assert main(["replay", str(path), "--out", str(tmp_path / "out.csv")]) == 0
+
+
+def test_a_run_that_overflows_is_refused_not_written(tmp_path, capsys, monkeypatch):
+    import viresad.trace as trace_module
+
+    monkeypatch.setattr(trace_module, "MAX_USAGE_PCT", float("inf"))  # past the reader's guard
+    path = tmp_path / "t.csv"
+    path.write_text("time,domain,usage\n5,a,3\n10,a,1.7e308\n15,a,-0\n20,a,1.7e308\n")
+    out = tmp_path / "out.csv"
+    with np.errstate(all="ignore"):
+        assert (
+            main(["replay", str(path), "--filter", "kalman", "--window", "2", "--out", str(out)])
+            == 2
+        )
+    err = capsys.readouterr().err
+    assert "computed a non-finite value" in err and err.count("\n") == 1
+    assert not out.exists()
 
 
 def test_gzip_trace_and_missing_file(tmp_path):

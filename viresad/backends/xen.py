@@ -63,7 +63,13 @@ class XenConfig:
     xl: str = setting("/usr/sbin/xl", "Absolute path of the xl tool.", restart=True)
     xentop: str = setting("/usr/sbin/xentop", "Absolute path of the xentop tool.", restart=True)
     timeout_s: float = setting(
-        5.0, "Time limit of one xl call.", unit="s", minimum=0, min_open=True, restart=True
+        5.0,
+        "Time limit of one xl call.",
+        unit="s",
+        minimum=0,
+        maximum=300,
+        min_open=True,
+        restart=True,
     )
 
 
