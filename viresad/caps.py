@@ -1,18 +1,24 @@
-"""From allocations to caps in force: validation, the cap writer, and on_exit.
+"""From allocations to caps in force: validation, the cap writer, the read-back, and on_exit.
 
 A cap is written only when it is valid (`cap_problem`) and differs enough from the cap in
 force; writes go largest rise first within half an interval, so a slow or hanging tool
-defers the rest instead of stalling the loop. The writer remembers the caps in force
-(read at start or written by viresad) and which domains it has capped, for on_exit.
+defers the rest instead of stalling the loop. Before viresad first writes a domain's cap, the
+cap it found is saved in the state file (state.py), so on_exit (and `viresad restore`) give
+back the operator's caps even after a crash. Every interval the caps in force are read back
+(`verify`): a cap that is not what viresad wrote is counted and written again, or, with
+`respect_manual_caps`, left to whoever changed it. on_exit writes in parallel within a
+deadline; what does not fit stays in the state file.
 """
 
 from __future__ import annotations
 
 import logging
 import math
+import queue
 import threading
 import time
-from collections.abc import Collection, Sequence
+from collections.abc import Callable, Collection, Hashable, Mapping, Sequence
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -20,10 +26,16 @@ from viresad.backends.base import Backend, BackendError, DomainInfo, DomainRef
 from viresad.config import Config
 from viresad.metrics import ErrorLog, Metrics
 from viresad.params import FilterParams
+from viresad.state import Entry, StateStore, in_memory
 
 log = logging.getLogger(__name__)
 
 WRITE_BUDGET = 0.5  # of an interval: the longest the writes of one control step may take
+# The read-back (one `xl sched-credit` + `xl sched-credit2` listing) runs at the first control
+# step at least this long after the previous one: every interval at the default 5 s, every
+# few intervals when they are shorter, so it costs at most 2 xl calls per 5 s.
+READBACK_EVERY_S = 5.0
+EXIT_WORKERS = 4  # parallel cap writes at exit: xl calls wait on Xen, not on our CPU
 
 
 def cap_problem(cap: object, a_min: float, a_max: float, max_vcpus: int) -> str | None:
@@ -58,34 +70,175 @@ def to_cap(allocation_pct: float, a_min: float, a_max: float) -> int | float:
     return int(min(max(round(allocation_pct), lo), hi))
 
 
+@dataclass(frozen=True)
+class ExitResult:
+    """What on_exit (or `viresad restore`/`uncap`) did: every target is in one of these."""
+
+    mode: str
+    done: tuple[DomainRef, ...] = ()
+    failed: Mapping[DomainRef, str] = field(default_factory=dict)  # ref -> why
+    left: tuple[DomainRef, ...] = ()  # not finished within the deadline (still in the state)
+
+    @property
+    def complete(self) -> bool:
+        return not self.failed and not self.left
+
+
+def run_bounded(
+    jobs: Mapping[Hashable, Callable[[], object]], workers: int, deadline: float | None
+) -> dict[Hashable, BaseException | None]:
+    """Run `jobs` on up to `workers` daemon threads until all finished or time.monotonic()
+    reaches `deadline` (None: no deadline). Returns, per finished job, None or its exception;
+    the jobs missing were not finished (a hanging tool is abandoned, never waited for:
+    daemon threads do not hold the process at exit)."""
+    todo: queue.SimpleQueue[Hashable] = queue.SimpleQueue()
+    for key in jobs:
+        todo.put(key)
+    results: dict[Hashable, BaseException | None] = {}
+    cond = threading.Condition()
+
+    def work() -> None:
+        while True:
+            if deadline is not None and time.monotonic() >= deadline:
+                return
+            try:
+                key = todo.get_nowait()
+            except queue.Empty:
+                return
+            try:
+                jobs[key]()
+                outcome: BaseException | None = None
+            except Exception as exc:  # reported per job by the caller
+                outcome = exc
+            with cond:
+                results[key] = outcome
+                cond.notify_all()
+
+    for i in range(max(1, min(workers, len(jobs)))):
+        threading.Thread(target=work, name=f"viresad-exit-{i}", daemon=True).start()
+    with cond:
+        while len(results) < len(jobs):
+            wait_s = None if deadline is None else deadline - time.monotonic()
+            if wait_s is not None and wait_s <= 0:
+                break
+            cond.wait(wait_s)
+        return dict(results)
+
+
 class CapWriter:
-    def __init__(self, backend: Backend, metrics: Metrics, errors: ErrorLog) -> None:
+    def __init__(
+        self,
+        backend: Backend,
+        metrics: Metrics,
+        errors: ErrorLog,
+        state: StateStore | None = None,
+    ) -> None:
         self.backend = backend
         self.metrics = metrics
         self.errors = errors
-        self.in_force: dict[DomainRef, int] = {}  # read at start or written by us
-        self.initial: dict[DomainRef, int] = {}  # read at start: what on_exit restores
-        self.written: set[DomainRef] = set()
+        # What viresad found before its first write of each domain: on_exit restores it.
+        self.state = state if state is not None else in_memory(backend.name)
+        self.in_force: dict[DomainRef, int] = {}  # read (at start, every interval) or written
+        self.confirmed: set[DomainRef] = set()  # our write was read back as in force
+        self.hands_off: set[str] = set()  # respect_manual_caps: someone else's cap wins
         self.stop = threading.Event()  # set by the loop's caller; ends a long write phase
+        self._lock = threading.Lock()  # _closing and _inflight, between the loop and on_exit
+        self._closing = False
+        self._inflight: set[DomainRef] = set()
+        self.readback_every_s = READBACK_EVERY_S
+        self._read_back_at = -math.inf  # time.monotonic() of the last read-back
+
+    @property
+    def written(self) -> set[DomainRef]:
+        """The domains viresad may have written (their found cap is in the state)."""
+        return {r for r, e in self.state.entries().items() if e.written}
 
     def read_initial(self) -> None:
+        """Read the caps in force; the state's entries of instances that are gone go."""
         try:
-            self.initial = dict(self.backend.read_caps())
-            self.in_force.update(self.initial)
+            caps = self.backend.read_caps()
         except BackendError as err:
             self.errors.backend_error(err)
+            return
+        self.in_force.update(caps)
+        self._prune(caps)
+
+    def _prune(self, present: Mapping[DomainRef, int]) -> None:
+        gone = self.state.keep_only(present)
+        if gone:
+            names = ", ".join(f"{e.name} (domid {e.domid})" for e in gone[:10])
+            log.info(
+                "state: %d domain instance(s) gone, their entries dropped: %s", len(gone), names
+            )
+            self.state.save()
 
     def reread(self) -> None:
         """Forget the caps in force and read them again (a dry run's were never written)."""
         self.in_force = {}
+        self.confirmed.clear()
         try:
             self.in_force.update(self.backend.read_caps())
         except BackendError as err:  # unknown caps are written at the next interval
             self.errors.backend_error(err)
 
     def forget(self, ref: DomainRef) -> None:
+        """A domain no longer controlled (gone, rebooted, excluded). Its state entry stays
+        until a read-back shows the instance gone: an excluded domain's cap is still ours."""
         self.in_force.pop(ref, None)
-        self.written.discard(ref)
+        self.confirmed.discard(ref)
+
+    def verify(self, config: Config) -> None:
+        """Read the caps in force back (every READBACK_EVERY_S at most) and compare them
+        with what viresad wrote.
+
+        A difference on a domain viresad wrote is counted (viresad_cap_mismatches_total) and
+        logged at most once a minute; the cap read becomes the one in force, so `apply`
+        writes viresad's again. With respect_manual_caps, a change to a cap that had been
+        read back as ours is someone else's: that domain is left alone until restart, the
+        cap they set becoming its original. A write never confirmed (xl said yes, the cap
+        did not move) is always written again.
+        """
+        now = time.monotonic()
+        if config.dry_run or now - self._read_back_at < self.readback_every_s:
+            return
+        self._read_back_at = now
+        try:
+            actual = self.backend.read_caps()
+        except BackendError as err:
+            self.errors.backend_error(err)
+            return
+        self._prune(actual)
+        entries = self.state.entries()
+        mismatched = []
+        for ref, cap in actual.items():
+            believed = self.in_force.get(ref)
+            self.in_force[ref] = cap
+            entry = entries.get(ref)
+            if entry is None or not entry.written or believed is None:
+                continue  # not viresad's cap (or not known): nothing to compare
+            if believed == cap:
+                self.confirmed.add(ref)
+                continue
+            self.metrics.cap_mismatches.inc()
+            mismatched.append(f"{ref.name} (domid {ref.domid}) {cap}, viresad wrote {believed}")
+            if config.respect_manual_caps and ref in self.confirmed:
+                self.hands_off.add(ref.name)
+                self.state.mark_unwritten(ref, cap)
+                log.warning(
+                    "%s: cap changed to %d by someone else (respect_manual_caps): left alone "
+                    "until viresad restarts; on_exit keeps that cap",
+                    ref.name,
+                    cap,
+                )
+            self.confirmed.discard(ref)
+        if mismatched:
+            self.errors.rate_limited(
+                "read_back",
+                "mismatch",
+                f"caps in force differ from viresad's writes: {'; '.join(mismatched[:10])}"
+                + (f" (and {len(mismatched) - 10} more)" if len(mismatched) > 10 else ""),
+            )
+            self.state.save()
 
     def cap_pct(self, ref: DomainRef) -> int:
         """The cap in force, 0 when uncapped or unknown (as exported)."""
@@ -107,6 +260,8 @@ class CapWriter:
         ok = True
         pending: list[tuple[float, DomainInfo, int]] = []
         for info, alloc, p in zip(infos, allocation_pct, params, strict=True):
+            if info.ref.name in self.hands_off:
+                continue
             cap = min(to_cap(float(alloc), p.a_min, p.a_max), 100 * info.max_vcpus)
             problem = cap_problem(cap, p.a_min, p.a_max, info.max_vcpus)
             if problem is not None:
@@ -133,6 +288,26 @@ class CapWriter:
         in_bounds = in_bounds and current <= 100 * info.max_vcpus
         return not in_bounds or abs(cap - current) >= config.min_cap_change
 
+    def _remember_originals(self, refs: Sequence[DomainRef]) -> None:
+        """Before the first write of each domain, save the cap found (write-ahead: a crash
+        during the write still leaves the original on disk). An entry from an earlier
+        instance keeps its original: those are the operator's caps, not viresad's."""
+        entries = self.state.entries()
+        new = []
+        for ref in refs:
+            entry = entries.get(ref)
+            if entry is None:
+                new.append(Entry(ref.name, ref.domid, self.in_force.get(ref), True))
+            elif not entry.written:  # left to someone else before: their cap now is the original
+                original = self.in_force.get(ref, entry.original_pct)
+                new.append(Entry(ref.name, ref.domid, original, True))
+        if new:
+            self.state.put(new)
+            if not self.state.save():
+                self.errors.rate_limited(
+                    "state", "write", "state file not saved: a crash now loses original caps"
+                )
+
     def _write(self, config: Config, pending: list[tuple[float, DomainInfo, int]]) -> bool:
         """Write caps, largest rise first, within a time budget of half an interval.
 
@@ -142,9 +317,15 @@ class CapWriter:
         """
         pending.sort(key=lambda item: -item[0])
         budget_end = time.monotonic() + WRITE_BUDGET * config.interval
+        if not config.dry_run:
+            self._remember_originals([info.ref for _, info, _ in pending])
         ok = True
         for done, (_, info, cap) in enumerate(pending):
-            if self.stop.is_set() or time.monotonic() > budget_end:
+            with self._lock:
+                closing = self._closing
+                if not closing and not config.dry_run:
+                    self._inflight.add(info.ref)
+            if closing or self.stop.is_set() or time.monotonic() > budget_end:
                 deferred = len(pending) - done
                 self.metrics.cap_writes.labels("deferred").inc(deferred)
                 self.errors.rate_limited(
@@ -153,6 +334,8 @@ class CapWriter:
                     f"{deferred} cap write(s) deferred to the next interval "
                     "(time budget exhausted)",
                 )
+                with self._lock:
+                    self._inflight.discard(info.ref)
                 return False
             if config.dry_run:
                 self.metrics.cap_writes.labels("dry_run").inc()
@@ -170,31 +353,95 @@ class CapWriter:
                 self.metrics.cap_writes.labels("error").inc()
                 self.errors.backend_error(err)
                 if err.kind == "timeout":
+                    self.in_force.pop(info.ref, None)  # it may have been written: read it back
                     budget_end = 0.0  # defer the rest: the tool is hanging
                 continue
+            finally:
+                with self._lock:
+                    self._inflight.discard(info.ref)
             self.metrics.cap_writes.labels("ok").inc()
             self.in_force[info.ref] = cap
-            self.written.add(info.ref)
+            self.confirmed.discard(info.ref)
         return ok
 
-    def on_exit(self, config: Config, current: Collection[DomainRef]) -> None:
-        """Apply on_exit to the `current` domains: leave the caps, restore those read at
-        start (uncapping the others viresad capped), or uncap every one viresad capped."""
+    def on_exit(
+        self,
+        config: Config,
+        current: Collection[DomainRef],
+        deadline: float | None = None,
+        workers: int = EXIT_WORKERS,
+    ) -> ExitResult | None:
+        """Apply on_exit to the `current` domains: leave the caps, restore the ones found
+        before viresad's first write (uncapping those found uncapped or unknown), or uncap
+        every one viresad wrote. Writes run in parallel until `deadline` (time.monotonic());
+        what is done leaves the state file, what is not stays for the next start or
+        `viresad restore`. No control write starts after this is called."""
+        with self._lock:
+            self._closing = True
+            busy = set(self._inflight)
         mode = config.on_exit
         if mode == "leave" or config.dry_run:
-            return
-        if mode == "restore":
-            targets = {r: c for r, c in self.initial.items() if r in current}
-            targets.update({r: 0 for r in self.written if r not in self.initial})
+            return None
+        entries = {r: e for r, e in self.state.entries().items() if r in current}
+        for ref in busy & set(entries):  # a control write still running: it is not ours to race
+            log.warning(
+                "on_exit %s: %s: a cap write is still running, left in the state", mode, ref.name
+            )
+        targets = exit_targets(mode, [e for r, e in entries.items() if r not in busy])
+        result = apply_targets(self.backend, mode, targets, deadline, workers, self.in_force)
+        result = ExitResult(
+            mode, result.done, result.failed, (*result.left, *sorted(busy & set(entries)))
+        )
+        # Done, and the domains viresad does not hold a cap of: nothing left to give back.
+        self.state.drop((*result.done, *(r for r, e in entries.items() if not e.written)))
+        self.state.save()
+        return result
+
+
+def exit_targets(mode: str, entries: Collection[Entry]) -> dict[DomainRef, int]:
+    """The cap each domain is given by on_exit `mode` (restore or uncap); 0 = no cap."""
+    if mode == "restore":
+        return {e.ref: e.original_pct or 0 for e in entries if e.written}
+    return {e.ref: 0 for e in entries if e.written}
+
+
+def apply_targets(
+    backend: Backend,
+    mode: str,
+    targets: Mapping[DomainRef, int],
+    deadline: float | None,
+    workers: int = EXIT_WORKERS,
+    in_force: Mapping[DomainRef, int] | None = None,
+) -> ExitResult:
+    """Write `targets` in parallel until `deadline`; each one's outcome, logged per domain."""
+    t0 = time.monotonic()
+    already = [r for r, cap in targets.items() if in_force is not None and in_force.get(r) == cap]
+    todo = {r: cap for r, cap in targets.items() if r not in already}
+
+    def job(ref: DomainRef, cap: int) -> Callable[[], object]:
+        if cap == 0:
+            return lambda: backend.remove_cap(ref)
+        return lambda: backend.set_cap(ref, cap)
+
+    outcomes = run_bounded({r: job(r, c) for r, c in todo.items()}, workers, deadline)
+    done = list(already)
+    failed: dict[DomainRef, str] = {}
+    for ref, exc in outcomes.items():
+        assert isinstance(ref, DomainRef)
+        if exc is None:
+            done.append(ref)
         else:
-            targets = {r: 0 for r in self.written}
-        for ref, cap in targets.items():
-            if self.in_force.get(ref) == cap:
-                continue
-            try:
-                if cap == 0:
-                    self.backend.remove_cap(ref)
-                else:
-                    self.backend.set_cap(ref, cap)
-            except (BackendError, ValueError) as err:
-                log.error("on_exit %s: %s: %s", mode, ref.name, err)
+            failed[ref] = str(exc)
+            log.error("on_exit %s: %s (domid %d): %s", mode, ref.name, ref.domid, exc)
+    left = tuple(sorted(r for r in todo if r not in outcomes))
+    if targets:
+        log.info(
+            "on_exit %s: %d of %d domain(s) done in %.2f s%s%s",
+            mode,
+            len(done),
+            len(targets),
+            time.monotonic() - t0,
+            f", {len(failed)} failed" if failed else "",
+            f", {len(left)} not done by the deadline (kept in the state file)" if left else "",
+        )
+    return ExitResult(mode, tuple(sorted(done)), failed, left)

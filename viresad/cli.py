@@ -7,8 +7,10 @@ import json
 import sys
 from collections.abc import Mapping, Sequence
 from dataclasses import fields, replace
+from pathlib import Path
 
 from viresad import __version__
+from viresad.backends.base import BackendError
 from viresad.config import Config, ConfigError, load
 from viresad.declare import declaration, default, scalar
 from viresad.params import FILTERS, FilterParams, GroupSpec, group_params
@@ -16,6 +18,7 @@ from viresad.replay import ORACLE, format_table, replay, summarize, write_runs_c
 from viresad.trace import TraceError, read_trace
 from viresad.workloads import WORKLOADS
 
+EXIT_FAILED = 1  # restore/uncap: a domain's cap could not be written
 EXIT_USAGE = 2
 EXIT_INTERRUPTED = 130  # 128 + SIGINT, as shells report it
 
@@ -84,6 +87,23 @@ def _parser() -> argparse.ArgumentParser:
     )
     ex.add_argument("--out", metavar="DIR", help="write per-controller CSV, JSON and PNG here")
     _add_param_flags(ex, "the controller: parameters", skip=("filter",))  # --filters chooses
+
+    for mode, what in (
+        ("restore", "give every domain viresad capped the cap it had before viresad"),
+        ("uncap", "remove the cap of every domain viresad capped"),
+    ):
+        sp = sub.add_parser(
+            mode,
+            allow_abbrev=False,
+            help=f"{what} (from the state file; stop the daemon first)",
+        )
+        sp.add_argument(
+            "--config",
+            dest="state_config",
+            metavar="FILE",
+            required=True,
+            help="the daemon's configuration (its backend and state_file)",
+        )
     return parser
 
 
@@ -251,9 +271,69 @@ def _run_experiment(args: argparse.Namespace) -> int:
     return 0
 
 
+def _run_state_command(mode: str, config_path: str) -> int:
+    """`viresad restore|uncap`: apply the state file's originals (or no cap) to the domains
+    viresad capped, for an operator removing viresad. 0 when every one is done."""
+    from viresad.caps import apply_targets, exit_targets
+    from viresad.daemon import make_backend, setup_logging
+    from viresad.state import Identity, StateStore
+
+    config = load(config_path)
+    if not config.state_file:
+        raise UsageError(f'{config_path}: state_file is "": there is no state file to {mode} from')
+    setup_logging(config.log_level)
+    store = StateStore(Path(config.state_file), Identity.here(config.backend))
+    if not store.path or not store.path.exists():
+        print(f"viresad {mode}: no state file {config.state_file}: nothing to do")
+        return 0
+    if not store.lock():
+        print(
+            f"viresad: error: {config.state_file} is locked: viresad is running; "
+            "stop it first (its on_exit applies the same)",
+            file=sys.stderr,
+        )
+        return EXIT_FAILED
+    store.load()  # a corrupt or foreign file is set aside (logged) and gives no entries
+    entries = store.entries()
+    if not entries:
+        print(f"viresad {mode}: the state file lists no domain: nothing to do")
+        return 0
+    backend, _clock = make_backend(config)
+    try:
+        try:
+            backend.start()
+            caps = backend.read_caps()
+        except BackendError as err:
+            print(f"viresad: error: {mode}: cannot read the domains: {err}", file=sys.stderr)
+            return EXIT_FAILED
+        gone = [r for r in entries if r not in caps]
+        for ref in gone:
+            print(f"viresad {mode}: {ref.name} (domid {ref.domid}): gone, nothing to do")
+        present = [e for r, e in entries.items() if r in caps]
+        targets = exit_targets(mode, present)
+        result = apply_targets(backend, mode, targets, deadline=None, in_force=caps)
+    finally:
+        backend.close()
+    for ref in result.done:
+        cap = targets[ref]
+        print(
+            f"viresad {mode}: {ref.name} (domid {ref.domid}): {f'cap {cap}' if cap else 'no cap'}"
+        )
+    for ref, why in result.failed.items():
+        print(f"viresad: error: {mode}: {ref.name} (domid {ref.domid}): {why}", file=sys.stderr)
+    unwritten = [e.ref for e in present if not e.written]
+    store.drop((*result.done, *gone, *unwritten))
+    if not store.save():
+        print(f"viresad: error: {config.state_file} could not be updated", file=sys.stderr)
+        return EXIT_FAILED
+    return 0 if result.complete else EXIT_FAILED
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:
+        if args.command in ("restore", "uncap"):
+            return _run_state_command(args.command, args.state_config)
         if args.command == "replay":
             return _run_replay(args)
         if args.command == "experiment":

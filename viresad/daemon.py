@@ -1,8 +1,10 @@
 """The daemon process: logging, backend, metrics endpoint, signals, systemd notify.
 
-SIGTERM/SIGINT stop the loop (within one sleep), apply on_exit and end the xentop child;
+The control loop (and reloads) run on their own thread; the main thread waits for a stop.
+SIGTERM/SIGINT stop within STOP_BUDGET_S whatever the tools do: on_exit writes in parallel
+until its deadline (what is left stays in the state file), the xentop child is ended.
 SIGHUP reloads the config file (an invalid one is logged and the running one kept).
-Signal handlers only set flags; all work happens in the loop's thread.
+Signal handlers only set flags.
 """
 
 from __future__ import annotations
@@ -12,6 +14,8 @@ import os
 import signal
 import sys
 import threading
+import time
+from collections.abc import Callable
 
 from viresad import __version__, backends
 from viresad.backends.base import Backend
@@ -20,6 +24,7 @@ from viresad.config import Config, ConfigError, load
 from viresad.loop import ControlLoop
 from viresad.metrics import Metrics, Snapshot, serve
 from viresad.sdnotify import Notifier
+from viresad.state import for_daemon
 
 log = logging.getLogger("viresad")
 
@@ -53,15 +58,45 @@ def make_backend(config: Config) -> tuple[Backend, Clock]:
     return backends.get(config.backend).create(config)
 
 
+# SIGTERM to exit within STOP_BUDGET_S whatever the tools do (the unit's TimeoutStopSec is
+# above it): on_exit writes until EXIT_WRITES_S after the signal, then each remaining step
+# (the backend's close, the metrics server's shutdown) is waited for at most its own bound.
+STOP_BUDGET_S = 2.0
+EXIT_WRITES_S = 1.4
+JOIN_S = 0.25  # the control thread, normally asleep; a tool call in flight is not waited for
+CLOSE_S = 0.25
+SERVER_S = 0.6  # socketserver's shutdown waits for its poll interval (0.5 s)
+
+
+def _bounded(action: Callable[[], object], limit_s: float, what: str) -> None:
+    """Run `action` on a daemon thread and wait at most `limit_s` (a hanging tool holds
+    the backend's lock: it is abandoned, and systemd's KillMode ends its process)."""
+
+    def run() -> None:
+        try:
+            action()
+        except Exception:
+            log.exception("%s failed", what)
+
+    thread = threading.Thread(target=run, name=f"viresad-{what}", daemon=True)
+    thread.start()
+    thread.join(limit_s)
+    if thread.is_alive():
+        log.warning("%s did not finish within %.2f s: abandoned", what, limit_s)
+
+
 def run_daemon(config: Config, config_path: str) -> int:
     setup_logging(config.log_level)
     notifier = Notifier()
     wake = threading.Event()  # ends loop.run(): for a stop or a reload
     terminate = threading.Event()  # a stop always wins over a pending reload
     reload_requested = threading.Event()
+    stopped_at: list[float] = []  # time.monotonic() of the first stop signal
 
     def on_stop(signum: int, _frame: object) -> None:
-        log.info("received %s: stopping", signal.Signals(signum).name)
+        if not stopped_at:
+            stopped_at.append(time.monotonic())
+            log.info("received %s: stopping", signal.Signals(signum).name)
         terminate.set()
         wake.set()
 
@@ -77,50 +112,94 @@ def run_daemon(config: Config, config_path: str) -> int:
     backend, clock = make_backend(config)
     for collector in backend.collectors():
         metrics.add_collector(collector)
+    state = for_daemon(config.state_file, config.backend)
     server = None
     address = config.metrics.address
+    failure: list[BaseException] = []
+    shutdown: threading.Thread | None = None  # the metrics server's
     try:
         if address is not None:
             server = serve(metrics, *address)
             log.info("metrics on http://%s:%d/metrics", address[0], server[0].server_port)
-        loop = ControlLoop(config, backend, clock, metrics)
-        loop.start()
-        log.info(
-            "viresad %s started: backend %s, %s every %gs, control every %gs%s",
-            __version__,
-            config.backend,
-            config.controller.filter,
-            config.sample_period,
-            config.interval,
-            " (dry run: no cap is written)" if config.dry_run else "",
-        )
-        notifier.ready(f"controlling with {config.backend}")
+        loop = ControlLoop(config, backend, clock, metrics, state=state)
 
-        def on_interval(snap: Snapshot) -> None:
-            notifier.watchdog()
-            notifier.status(f"interval {snap.interval}: {len(snap.domains)} domains")
+        def control() -> None:
+            """The loop and reloads, on their own thread: the main thread stays free to
+            stop on time even while a tool call hangs."""
+            try:
+                _control(loop, config_path, metrics, notifier, wake, terminate, reload_requested)
+            except BaseException as exc:  # re-raised by the main thread after on_exit
+                failure.append(exc)
+                terminate.set()
 
-        while not terminate.is_set():
-            loop.run(wake, on_interval)
-            wake.clear()
-            if terminate.is_set():
+        worker = threading.Thread(target=control, name="viresad-control", daemon=True)
+        worker.start()
+        while not terminate.wait(0.5):  # a timed wait: signal handlers run meanwhile
+            if not worker.is_alive():
                 break
-            if reload_requested.is_set():
-                reload_requested.clear()
-                notifier.reloading()
-                _reload(loop, config_path, metrics)
-                notifier.ready("reloaded")
-            if terminate.is_set() or reload_requested.is_set():
-                wake.set()  # a signal arrived while reloading: handle it next round
+        start_s = stopped_at[0] if stopped_at else time.monotonic()
         notifier.stopping()
-        loop.on_exit()
+        if server is not None:  # its shutdown waits for a poll of up to 0.5 s: meanwhile
+            shutdown = threading.Thread(target=server[0].shutdown, daemon=True)
+            shutdown.start()
+        worker.join(JOIN_S)
+        try:
+            loop.on_exit(deadline=start_s + EXIT_WRITES_S)
+        except Exception:  # the state keeps what was not done
+            log.exception("on_exit failed")
     finally:
-        backend.close()
+        _bounded(backend.close, CLOSE_S, "backend close")
         if server is not None:
-            server[0].shutdown()
-            server[0].server_close()
+            if shutdown is None:
+                shutdown = threading.Thread(target=server[0].shutdown, daemon=True)
+                shutdown.start()
+            shutdown.join(SERVER_S)
+            if not shutdown.is_alive():  # closing under a running serve_forever would raise
+                server[0].server_close()
+    if failure:
+        raise failure[0]
     log.info("stopped")
     return 0
+
+
+def _control(
+    loop: ControlLoop,
+    config_path: str,
+    metrics: Metrics,
+    notifier: Notifier,
+    wake: threading.Event,
+    terminate: threading.Event,
+    reload_requested: threading.Event,
+) -> None:
+    loop.start()
+    config = loop.config
+    log.info(
+        "viresad %s started: backend %s, %s every %gs, control every %gs%s",
+        __version__,
+        config.backend,
+        config.controller.filter,
+        config.sample_period,
+        config.interval,
+        " (dry run: no cap is written)" if config.dry_run else "",
+    )
+    notifier.ready(f"controlling with {config.backend}")
+
+    def on_interval(snap: Snapshot) -> None:
+        notifier.watchdog()
+        notifier.status(f"interval {snap.interval}: {len(snap.domains)} domains")
+
+    while not terminate.is_set():
+        loop.run(wake, on_interval)
+        wake.clear()
+        if terminate.is_set():
+            break
+        if reload_requested.is_set():
+            reload_requested.clear()
+            notifier.reloading()
+            _reload(loop, config_path, metrics)
+            notifier.ready("reloaded")
+        if terminate.is_set() or reload_requested.is_set():
+            wake.set()  # a signal arrived while reloading: handle it next round
 
 
 def _reload(loop: ControlLoop, config_path: str, metrics: Metrics) -> None:

@@ -15,13 +15,14 @@ import time
 from collections.abc import Callable, Sequence
 
 from viresad.backends.base import Backend, BackendError, DomainInfo
-from viresad.caps import CapWriter
+from viresad.caps import CapWriter, ExitResult
 from viresad.clock import Clock
 from viresad.config import Config, apply_reload
 from viresad.domains import DomainTracker
 from viresad.filters.bank import DomainBank, Estimator
 from viresad.metrics import DomainStatus, ErrorLog, Metrics, Snapshot, describe_interval
 from viresad.params import ADAPTIVE
+from viresad.state import StateStore
 
 log = logging.getLogger(__name__)
 
@@ -38,6 +39,7 @@ class ControlLoop:
         clock: Clock,
         metrics: Metrics,
         estimator: Callable[[Config], Estimator] | None = None,
+        state: StateStore | None = None,
     ) -> None:
         self.config = config
         self._make_estimator = estimator or _filter_bank
@@ -48,7 +50,7 @@ class ControlLoop:
         self._bank = self._make_estimator(config)
         self._errors = ErrorLog(metrics)
         self._domains = DomainTracker(config.exclude)
-        self._caps = CapWriter(backend, metrics, self._errors)
+        self._caps = CapWriter(backend, metrics, self._errors, state)
         self._status: dict[str, DomainStatus] = {}  # last known values per controlled domain
         self._started = False
 
@@ -119,6 +121,7 @@ class ControlLoop:
         stepped = 0
         if measured.infos:
             refs = measured.refs
+            self._caps.verify(self.config)  # caps in force read back: re-write what differs
             cap = self._caps.in_force_pct(refs)
             step = self._bank.step(
                 measured.names, measured.usage_pct, cap, self._domains.throttled_share(refs)
@@ -194,6 +197,7 @@ class ControlLoop:
                 deadline += missed * period
                 ticks += missed
 
-    def on_exit(self) -> None:
-        """Apply on_exit: leave the caps, restore those read at start, or uncap."""
-        self._caps.on_exit(self.config, self._domains.refs())
+    def on_exit(self, deadline: float | None = None) -> ExitResult | None:
+        """Apply on_exit until `deadline`: leave the caps, restore those found before
+        viresad first wrote them (the state file), or uncap."""
+        return self._caps.on_exit(self.config, self._domains.refs(), deadline)

@@ -200,6 +200,11 @@ class Metrics:
             ["result"],
             registry=r,
         )
+        self.cap_mismatches = Counter(
+            "viresad_cap_mismatches",
+            "Caps read back that differ from the cap viresad wrote (then written again).",
+            registry=r,
+        )
         self.backend_errors = Counter(
             "viresad_backend_errors",
             "Backend (xl/xentop) errors by operation and kind.",

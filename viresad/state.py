@@ -179,8 +179,8 @@ class StateStore:
     logged and the store goes on in memory: a full disk never stops control.
     """
 
-    def __init__(self, path: Path, identity: Identity) -> None:
-        self.path = path
+    def __init__(self, path: Path | None, identity: Identity) -> None:
+        self.path = path  # None: in memory only (state_file: "")
         self.identity = identity
         self._entries: dict[DomainRef, Entry] = {}
         self._lock = threading.Lock()
@@ -190,13 +190,15 @@ class StateStore:
     # ------------------------------------------------------------------ file
 
     @classmethod
-    def open(cls, path: str | Path, identity: Identity) -> StateStore:
+    def open(cls, path: str | Path | None, identity: Identity) -> StateStore:
         """The store at `path` with what a valid file holds; a bad one is set aside."""
-        store = cls(Path(path), identity)
+        store = cls(Path(path) if path else None, identity)
         store.load()
         return store
 
     def load(self) -> None:
+        if self.path is None:
+            return
         try:
             with open(self.path, "rb") as fh:
                 data = fh.read(MAX_BYTES + 1)
@@ -241,6 +243,7 @@ class StateStore:
             )
 
     def set_aside(self) -> Path | None:
+        assert self.path is not None
         stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
         aside = self.path.with_name(f"{self.path.name}.corrupt-{stamp}")
         try:
@@ -253,6 +256,8 @@ class StateStore:
     def lock(self) -> bool:
         """Take the state file's lock (held until the process ends); False when another
         viresad holds it."""
+        if self.path is None:
+            return True
         lock_path = self.path.with_name(self.path.name + ".lock")
         fd = os.open(lock_path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o600)
         try:
@@ -266,7 +271,7 @@ class StateStore:
     def save(self) -> bool:
         """Write the entries if they changed since the last save. False on a file error."""
         with self._lock:
-            if self._on_disk == self._entries:
+            if self.path is None or self._on_disk == self._entries:
                 return True
             try:
                 write_atomic(self.path, render(self.identity, self._entries.values()))
@@ -309,3 +314,35 @@ class StateStore:
             entry = self._entries.get(ref)
             if entry is not None:
                 self._entries[ref] = replace(entry, original_pct=original_pct, written=False)
+
+
+def in_memory(backend: str) -> StateStore:
+    """A store that keeps its entries in memory only (`state_file: ""`, tests)."""
+    return StateStore(None, Identity.here(backend))
+
+
+def for_daemon(state_file: str, backend: str) -> StateStore:
+    """The daemon's store: the file locked and read, else (no directory, locked by another
+    viresad, unreadable) in memory with the reason logged. Never raises."""
+    identity = Identity.here(backend)
+    if not state_file:
+        return StateStore(None, identity)
+    path = Path(state_file)
+    if not path.parent.is_dir():
+        log.warning(
+            "state directory %s does not exist (the unit's StateDirectory=viresad creates it): "
+            "the caps found before viresad are kept in memory only, a crash loses them",
+            path.parent,
+        )
+        return StateStore(None, identity)
+    store = StateStore(path, identity)
+    try:
+        locked = store.lock()
+    except OSError as exc:
+        log.error("state file %s: cannot lock: %s (kept in memory only)", path, exc)
+        return StateStore(None, identity)
+    if not locked:
+        log.error("state file %s is locked by another viresad process: kept in memory only", path)
+        return StateStore(None, identity)
+    store.load()
+    return store

@@ -1,14 +1,19 @@
 """Cap validation and the cap writer (caps.py) against a scripted backend."""
 
+import logging
+import threading
+import time
+
 import pytest
 from support.scripted import ScriptedBackend
 
-from viresad.backends.base import DomainInfo
+from viresad.backends.base import BackendError, DomainInfo
 from viresad.caps import CapWriter, cap_problem, to_cap
 from viresad.clock import ManualClock
 from viresad.config import Config, build
 from viresad.metrics import ErrorLog, Metrics
 from viresad.params import FilterParams
+from viresad.state import Entry, Identity, StateStore
 
 P = FilterParams(a_min=20, a_max=100)
 
@@ -103,3 +108,166 @@ def test_on_exit_uncap_and_leave():
     assert be.calls == []
     w.on_exit(build({"on_exit": "uncap"}, "t"), {r["web"]})
     assert be.calls == [("remove", r["web"], 0)]  # only what viresad capped
+
+
+# --- the state file: what viresad found survives a crash ------------------------------------
+
+
+def store_at(path) -> StateStore:
+    return StateStore.open(path, Identity.here("scripted"))
+
+
+def writer_on(be: ScriptedBackend, state: StateStore) -> CapWriter:
+    metrics = Metrics(process=False)
+    w = CapWriter(be, metrics, ErrorLog(metrics), state)
+    w.readback_every_s = 0.0  # every verify() reads back
+    w.read_initial()
+    return w
+
+
+def test_a_second_instance_after_a_crash_restores_the_original_caps(tmp_path):
+    be = ScriptedBackend(ManualClock())
+    web, db = be.add("web", 3, 0.0, cap=70), be.add("db", 4, 0.0, cap=0)
+    infos = [DomainInfo(web, 1), DomainInfo(db, 1)]
+    first = writer_on(be, store_at(tmp_path / "state.json"))
+    first.apply(Config(), infos, [50.0, 50.0], [P, P])
+    assert be.caps == {web: 50, db: 50}
+    # kill -9: no on_exit. The next instance finds viresad's own caps in force...
+    second = writer_on(be, store_at(tmp_path / "state.json"))
+    assert second.in_force == {web: 50, db: 50}
+    second.apply(Config(), infos, [40.0, 40.0], [P, P])
+    be.calls.clear()
+    result = second.on_exit(build({"on_exit": "restore"}, "t"), {web, db})
+    # ...and gives back the operator's, not the first instance's writes.
+    assert sorted(be.calls) == [("remove", db, 0), ("set", web, 70)]
+    assert result is not None and result.complete
+    assert store_at(tmp_path / "state.json").entries() == {}  # a complete restore clears it
+
+
+def test_the_original_is_on_disk_before_the_first_write(tmp_path):
+    path = tmp_path / "state.json"
+    be = ScriptedBackend(ManualClock())
+    web = be.add("web", 3, 0.0, cap=70)
+    seen = []
+    set_cap = be.set_cap
+    be.set_cap = lambda ref, cap: (seen.append(store_at(path).entries()), set_cap(ref, cap))
+    w = writer_on(be, StateStore(path, Identity.here("scripted")))
+    w.apply(Config(), [DomainInfo(web, 1)], [40.0], [P])
+    w.apply(Config(), [DomainInfo(web, 1)], [60.0], [P])
+    assert seen[0] == {web: Entry("web", 3, 70, True)}  # saved, then written
+    assert seen[1] == seen[0]  # later writes keep the original
+
+
+def test_entries_of_instances_gone_are_dropped_at_start(tmp_path):
+    path = tmp_path / "state.json"
+    be = ScriptedBackend(ManualClock())
+    web = be.add("web", 3, 0.0, cap=70)
+    w = writer_on(be, store_at(path))
+    w.apply(Config(), [DomainInfo(web, 1)], [40.0], [P])
+    be.remove(web)
+    be.add("web", 7, 0.0, cap=70)  # rebooted while viresad was down: a new instance
+    assert writer_on(be, store_at(path)).state.entries() == {}
+
+
+def test_a_cap_xl_did_not_apply_is_counted_and_written_again():
+    w, be, r = writer(web=70)
+    w.readback_every_s = 0.0
+    info = [DomainInfo(r["web"], 1)]
+    real_set = be.set_cap
+    be.set_cap = lambda ref, cap: be.calls.append(("set", ref, cap))  # exit 0, no change
+    w.apply(Config(), info, [40.0], [P])
+    w.verify(Config())
+    assert w.metrics.registry.get_sample_value("viresad_cap_mismatches_total") == 1
+    assert w.in_force[r["web"]] == 70  # believed what was read, not what was written
+    be.set_cap = real_set
+    w.apply(Config(), info, [40.0], [P])
+    assert be.caps[r["web"]] == 40 and len(be.calls) == 2
+    w.verify(Config())
+    assert w.metrics.registry.get_sample_value("viresad_cap_mismatches_total") == 1
+
+
+def test_without_respect_manual_caps_an_operators_change_is_undone():
+    w, be, r = writer(web=70)
+    w.readback_every_s = 0.0
+    info = [DomainInfo(r["web"], 1)]
+    w.apply(Config(), info, [40.0], [P])
+    w.verify(Config())  # read back as written: confirmed
+    be.caps[r["web"]] = 0  # uncapped by hand
+    w.verify(Config())
+    w.apply(Config(), info, [40.0], [P])
+    assert be.caps[r["web"]] == 40 and r["web"].name not in w.hands_off
+
+
+def test_with_respect_manual_caps_an_operators_change_wins_until_restart(caplog):
+    cfg = build({"respect_manual_caps": True, "on_exit": "restore"}, "t")
+    w, be, r = writer(web=70, db=60)
+    w.readback_every_s = 0.0
+    infos = [DomainInfo(r["web"], 1), DomainInfo(r["db"], 1)]
+    w.apply(cfg, infos, [40.0, 40.0], [P, P])
+    w.verify(cfg)
+    be.caps[r["web"]] = 0  # uncapped by hand
+    with caplog.at_level(logging.WARNING, "viresad.caps"):
+        w.verify(cfg)
+    assert "web: cap changed to 0 by someone else" in caplog.text
+    be.calls.clear()
+    w.apply(cfg, infos, [55.0, 55.0], [P, P])
+    assert be.calls == [("set", r["db"], 55)]  # web is left alone
+    be.calls.clear()
+    w.on_exit(cfg, {r["web"], r["db"]})
+    assert be.calls == [("set", r["db"], 60)]  # web keeps the operator's cap
+
+
+def test_on_exit_stops_at_its_deadline_and_keeps_what_is_left(tmp_path):
+    path = tmp_path / "state.json"
+    be = ScriptedBackend(ManualClock())
+    refs = [be.add(f"d{i}", i + 1, 0.0, cap=70) for i in range(6)]
+    w = writer_on(be, store_at(path))
+    w.apply(Config(), [DomainInfo(r, 1) for r in refs], [40.0] * 6, [P] * 6)
+    release = threading.Event()
+    hung = refs[0]
+    set_cap = be.set_cap
+
+    def hanging(ref, cap):
+        if ref == hung:
+            release.wait(30)  # xl hangs on this domain
+        set_cap(ref, cap)
+
+    be.set_cap = hanging
+    result = w.on_exit(build({"on_exit": "restore"}, "t"), set(refs), time.monotonic() + 0.5)
+    release.set()
+    assert result is not None and result.left == (hung,)
+    assert set(result.done) == set(refs) - {hung}
+    assert set(store_at(path).entries()) == {hung}  # the next start or `viresad restore`
+
+
+def test_on_exit_writes_in_parallel_and_reports_failures():
+    w, be, r = writer(**{f"d{i}": 70 for i in range(8)})
+    infos = [DomainInfo(ref, 1) for ref in r.values()]
+    w.apply(Config(), infos, [40.0] * 8, [P] * 8)
+    running, peak = [0], [0]
+    lock = threading.Lock()
+    set_cap = be.set_cap
+
+    def slow(ref, cap):
+        with lock:
+            running[0] += 1
+            peak[0] = max(peak[0], running[0])
+        time.sleep(0.05)
+        with lock:
+            running[0] -= 1
+        if ref == r["d3"]:
+            raise BackendError("set_cap", "exit_status", "boom")
+        set_cap(ref, cap)
+
+    be.set_cap = slow
+    result = w.on_exit(build({"on_exit": "restore"}, "t"), set(r.values()))
+    assert peak[0] > 1  # not one xl after the other
+    assert list(result.failed) == [r["d3"]] and len(result.done) == 7
+    assert set(w.state.entries()) == {r["d3"]}  # what failed stays
+
+
+def test_no_control_write_starts_once_on_exit_began():
+    w, be, r = writer(web=70)
+    w.on_exit(build({"on_exit": "leave"}, "t"), {r["web"]})
+    assert not w.apply(Config(), [DomainInfo(r["web"], 1)], [40.0], [P])
+    assert be.calls == []

@@ -1,0 +1,152 @@
+"""The state file (state.py): atomic saves, files not trusted, the lock, the daemon's store."""
+
+import json
+import logging
+from dataclasses import replace
+
+import pytest
+
+from viresad.backends.base import DomainRef
+from viresad.state import (
+    SCHEMA,
+    VERSION,
+    Entry,
+    Identity,
+    StateStore,
+    for_daemon,
+    parse,
+    render,
+)
+
+HERE = Identity("m" * 32, "dom0", "boot-1", "xen")
+WEB = Entry("web 1", 3, 70, True)
+DB = Entry("db", 4, 0, True)
+
+
+def saved(path, *entries, identity=HERE):
+    store = StateStore(path, identity)
+    store.put(entries)
+    assert store.save()
+    return store
+
+
+def test_entries_survive_a_new_process_and_the_file_is_private(tmp_path):
+    path = tmp_path / "state.json"
+    saved(path, WEB, DB)
+    assert oct(path.stat().st_mode & 0o777) == "0o600"
+    again = StateStore.open(path, HERE)
+    assert again.entries() == {WEB.ref: WEB, DB.ref: DB}
+    assert [p.name for p in tmp_path.iterdir()] == ["state.json"]  # no temp file left
+
+
+def test_save_replaces_the_file_whole_and_skips_identical_saves(tmp_path):
+    path = tmp_path / "state.json"
+    store = saved(path, WEB)
+    before = path.stat().st_mtime_ns, path.stat().st_ino
+    assert store.save()
+    assert (path.stat().st_mtime_ns, path.stat().st_ino) == before  # nothing changed
+    store.drop([WEB.ref])
+    assert store.save()
+    assert path.stat().st_ino != before[1]  # a new file renamed over the old one
+    assert json.loads(path.read_text())["domains"] == []
+
+
+@pytest.mark.parametrize(
+    "text",
+    [
+        "{not json",
+        "",
+        '{"schema": "something-else", "version": 1}',
+        json.dumps({"schema": SCHEMA, "version": VERSION + 1}),
+        render(HERE, [WEB]).replace('"domid": 3', '"domid": true'),
+        render(HERE, [WEB]).replace('"original_pct": 70', '"original_pct": -5'),
+        render(HERE, [WEB]).replace('"written": true', '"written": "yes"'),
+        render(HERE, [WEB, replace(WEB, original_pct=10)]),  # the same instance twice
+        "[" * 100_000,  # deep nesting
+    ],
+)
+def test_a_corrupt_file_is_set_aside_and_never_trusted(tmp_path, caplog, text):
+    path = tmp_path / "state.json"
+    path.write_text(text)
+    with caplog.at_level(logging.ERROR, "viresad.state"):
+        store = StateStore.open(path, HERE)
+    assert store.entries() == {}
+    assert not path.exists()
+    aside = [p for p in tmp_path.iterdir() if p.name.startswith("state.json.corrupt-")]
+    assert len(aside) == 1 and aside[0].read_text() == text
+    assert "not trusted" in caplog.text and aside[0].name in caplog.text
+
+
+@pytest.mark.parametrize(
+    ("writer", "why"),
+    [
+        (replace(HERE, machine_id="o" * 32, hostname="other"), "written on machine"),
+        (replace(HERE, backend="fake"), "written for backend 'fake'"),
+        (replace(HERE, machine_id="", hostname="other"), "written on host 'other'"),
+    ],
+)
+def test_another_hosts_or_backends_file_is_set_aside(tmp_path, caplog, writer, why):
+    path = tmp_path / "state.json"
+    saved(path, WEB, identity=writer)
+    with caplog.at_level(logging.ERROR, "viresad.state"):
+        store = StateStore.open(path, HERE)
+    assert store.entries() == {} and not path.exists() and why in caplog.text
+
+
+def test_a_previous_boots_entries_are_dropped_not_applied(tmp_path, caplog):
+    path = tmp_path / "state.json"
+    saved(path, WEB, identity=replace(HERE, boot_id="boot-0"))
+    with caplog.at_level(logging.INFO, "viresad.state"):
+        store = StateStore.open(path, HERE)
+    assert store.entries() == {} and "previous boot" in caplog.text
+    assert path.exists()  # ours, only stale: rewritten at the next save
+    assert store.save() and parse(path.read_text()) == (HERE, {})
+
+
+def test_an_oversized_file_is_not_read_whole(tmp_path, monkeypatch):
+    path = tmp_path / "state.json"
+    saved(path, WEB)
+    monkeypatch.setattr("viresad.state.MAX_BYTES", 100)
+    assert StateStore.open(path, HERE).entries() == {}
+    assert any(p.name.startswith("state.json.corrupt-") for p in tmp_path.iterdir())
+
+
+def test_one_process_holds_the_lock(tmp_path):
+    first = StateStore(tmp_path / "state.json", HERE)
+    second = StateStore(tmp_path / "state.json", HERE)
+    assert first.lock()
+    assert not second.lock()
+
+
+def test_the_daemon_store_without_its_directory_keeps_memory_only(tmp_path, caplog):
+    missing = tmp_path / "no-such-dir" / "state.json"
+    with caplog.at_level(logging.WARNING, "viresad.state"):
+        store = for_daemon(str(missing), "xen")
+    assert store.path is None and "does not exist" in caplog.text
+    store.put([WEB])
+    assert store.save() and not missing.parent.exists()
+    assert for_daemon("", "xen").path is None
+
+
+def test_the_daemon_store_locks_and_reads_its_file(tmp_path, caplog):
+    path = tmp_path / "state.json"
+    identity = Identity.here("xen")
+    saved(path, WEB, identity=identity)
+    store = for_daemon(str(path), "xen")
+    assert store.path == path and store.entries() == {WEB.ref: WEB}
+    with caplog.at_level(logging.ERROR, "viresad.state"):
+        other = for_daemon(str(path), "xen")
+    assert other.path is None and "locked by another viresad" in caplog.text
+
+
+def test_a_save_that_fails_is_reported_not_raised(tmp_path, caplog):
+    (tmp_path / "file").write_text("")
+    store = StateStore(tmp_path / "file" / "state.json", HERE)  # its "directory" is a file
+    store.put([WEB])
+    with caplog.at_level(logging.ERROR, "viresad.state"):
+        assert not store.save()
+    assert "cannot write" in caplog.text and store.entries() == {WEB.ref: WEB}
+
+
+def test_entry_identity_is_name_and_domid():
+    assert WEB.ref == DomainRef("web 1", 3)
