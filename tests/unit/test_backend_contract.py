@@ -1,15 +1,16 @@
 """The Backend protocol (viresad/backends/base.py), promise by promise, for every backend.
 
-Each test runs against xen (the mock xl/xentop of tests/support/mock_xen), fake, and cgroup
-(v1 and v2 trees under tmp_path), each built as the daemon builds it: a configuration
-through `config.build`, then the registered factory. A backend's own behaviour (exact xl
-argv, the simulation, kernel file formats) is tested in its own module; what every backend
-owes the loop is tested here, once.
+Each test runs against xen (the mock xl/xentop of tests/support/mock_xen), fake, cgroup
+(v1 and v2 trees under tmp_path) and libvirt (the stand-in tests/support/fake_libvirt.py),
+each built as the daemon builds it: a configuration through `config.build`, then the
+registered factory. A backend's own behaviour (exact xl argv, the simulation, kernel file
+formats) is tested in its own module; what every backend owes the loop is tested here, once.
 """
 
 from __future__ import annotations
 
 import math
+import sys
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -20,6 +21,7 @@ from typing import Any
 import pytest
 from prometheus_client import CollectorRegistry, generate_latest
 from prometheus_client.metrics_core import Metric
+from support import fake_libvirt
 from support.cgroup_tree import Tree
 from support.paths import MOCK_XEN
 from support.xen_host import EVIL, EXCLUDED, LONG, WEB, MockXenHost
@@ -101,11 +103,22 @@ def cgroup_harness(version: int) -> Callable[[Path, pytest.MonkeyPatch], Harness
     return make
 
 
+def libvirt_harness(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Harness:
+    host = fake_libvirt.FakeHost()  # libvirt-python's calls, on the real clock
+    host.run("web", 40)
+    host.run("db", 150, vcpus=2)
+    monkeypatch.setitem(sys.modules, "libvirt", fake_libvirt.module(host))
+    settings = {"backend": "libvirt", "sample_period": 0.25, "interval": 1}
+    backend, advance = create(settings, period_s=0.3)
+    return Harness(backend, frozenset({"web", "db"}), "web", advance)
+
+
 HARNESSES = {
     "xen": xen_harness,
     "fake": fake_harness,
     "cgroup-v1": cgroup_harness(1),
     "cgroup-v2": cgroup_harness(2),
+    "libvirt": libvirt_harness,
 }
 
 

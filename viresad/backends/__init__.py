@@ -27,7 +27,12 @@ if TYPE_CHECKING:
 
 __all__ = ["BUILTIN", "BackendSpec", "get", "host_problems", "names", "register", "specs"]
 
-BUILTIN = ("viresad.backends.xen", "viresad.backends.fake", "viresad.backends.cgroup")
+BUILTIN = (
+    "viresad.backends.xen",
+    "viresad.backends.fake",
+    "viresad.backends.cgroup",
+    "viresad.backends.libvirt",
+)
 
 
 @dataclass(frozen=True)
