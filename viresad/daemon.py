@@ -203,12 +203,21 @@ def _control(
 
 
 def _reload(loop: ControlLoop, config_path: str, metrics: Metrics) -> None:
+    """Load the file again and apply it. A reload never ends the daemon: any failure of
+    loading (a ConfigError, or any exception the validator raises on an input it did not
+    foresee) is "invalid config, kept the running one", counted and logged."""
     try:
         new = load(config_path)
     except ConfigError as exc:
         metrics.config_reloads.labels("invalid").inc()
         for problem in exc.problems:
             log.error("reload rejected, keeping the running config: %s", problem)
+        return
+    except Exception as exc:  # a validator bug must not crash-loop the unit on this file
+        metrics.config_reloads.labels("invalid").inc()
+        log.exception(
+            "reload rejected, keeping the running config: %s: cannot load: %r", config_path, exc
+        )
         return
     loop.apply_config(new)
     setup_logging(loop.config.log_level)
