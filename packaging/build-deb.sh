@@ -21,6 +21,9 @@ if ! (cd "$HERE" && dpkg-checkbuilddeps) >/dev/null 2>&1; then
 fi
 
 VERSION=$(cd "$HERE" && dpkg-parsechangelog -S Version)
+UPSTREAM=$(sed -n 's/^version = "\(.*\)"$/\1/p' "$HERE/pyproject.toml")
+[ "$VERSION" = "$UPSTREAM" ] \
+  || { log "debian/changelog says $VERSION, pyproject.toml $UPSTREAM: add a changelog entry (dch -v)"; exit 1; }
 WORK=$(mktemp -d "${TMPDIR:-/tmp}/viresad-deb.XXXXXX")
 trap 'rm -rf "$WORK"' EXIT
 SRC=$WORK/viresad-$VERSION

@@ -20,6 +20,7 @@ import signal
 import socket
 import subprocess
 import time
+import tomllib
 import urllib.request
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -186,7 +187,8 @@ def test_dependencies_are_debian12s(chroot):
     assert versions["python3-prometheus-client"].startswith("0.16"), versions
     assert versions["python3-numpy"].startswith("1:1.24"), versions
     status = chroot.ok("dpkg-query", "-W", "-f", "${Status} ${Version}", "viresad")
-    assert status == "install ok installed 0.1.0"
+    version = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]["version"]
+    assert status == f"install ok installed {version}"
     # xen-utils is virtual; on Debian 12 apt picks xen-utils-4.17 for it
     assert "Inst xen-utils-4.17 " in chroot.simulated, chroot.simulated[-2000:]
 
