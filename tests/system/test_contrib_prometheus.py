@@ -29,9 +29,11 @@ pytestmark = pytest.mark.slow
 
 SCRAPE_S = 1
 HTTP_TIMEOUT_S = 5
-# Series the demo host cannot have: its fake backend has no faults and no cgroup.
+# Series the demo host cannot have: its fake backend has no faults, no cgroup and only
+# valid samples (a labelled counter has no series before its first count).
 NOT_IN_DEMO = {
     "viresad_backend_errors_total",
+    "viresad_samples_rejected_total",
     "viresad_domain_cfs_periods_total",
     "viresad_domain_cfs_throttled_periods_total",
     "viresad_domain_cfs_throttled_seconds_total",
