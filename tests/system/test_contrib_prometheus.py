@@ -174,7 +174,17 @@ def test_rules_evaluate_and_none_fires_against_a_healthy_daemon(host):
     assert firing == []
 
 
-def test_viresad_down_goes_pending_when_the_daemon_stops(host):
+def test_the_per_domain_alerts_see_every_domain(host):
+    # Their joins need c for every filter, not only adaptive's: one ratio per demo domain.
+    _, prom = host
+    joined = prom.query(
+        "viresad_domain_predicted_usage_cpus / viresad_domain_utilisation_target_ratio"
+        " - viresad_domain_cap_cpus"
+    )
+    assert sorted(s["metric"]["domain"] for s in joined) == ["batch", "db", "web"]
+
+
+def test_viresad_down_goes_pending_when_the_daemon_stops(host):  # last: stops the daemon
     daemon, prom = host
     assert daemon.stop() == 0
 
