@@ -10,8 +10,9 @@ A backend with series of its own (cgroup: the CFS counters) adds its collector w
 from __future__ import annotations
 
 import logging
+import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -26,6 +27,7 @@ from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily
 from prometheus_client.registry import Collector
 
 from viresad import __version__
+from viresad.exposition import ExpositionServer, start_server
 
 if TYPE_CHECKING:
     from viresad.backends.base import BackendError
@@ -250,8 +252,16 @@ class Metrics:
         """Register a backend's own series (e.g. the cgroup backend's CFS counters)."""
         self.registry.register(collector)
 
+    _listeners: tuple[Callable[[Snapshot], None], ...] = ()
+
+    def on_publish(self, listener: Callable[[Snapshot], None]) -> None:
+        """Call `listener` after each publish (the /metrics renderer: render the new page)."""
+        self._listeners = (*self._listeners, listener)
+
     def publish(self, snapshot: Snapshot) -> None:
         self._snapshots.publish(snapshot)
+        for listener in self._listeners:
+            listener(snapshot)
 
     def subsystem(self, name: str, ok: bool, duration_s: float) -> None:
         self.subsystem_success.labels(name).set(1.0 if ok else 0.0)
@@ -303,11 +313,9 @@ def describe_interval(snap: Snapshot, measured: int, duration_s: float) -> str:
     return " | ".join(parts) or "no domains with samples"
 
 
-def serve(metrics: Metrics, host: str, port: int):  # -> (server, thread)
-    """Start the /metrics endpoint on the configured address only."""
-    from prometheus_client import start_http_server
-
-    started = start_http_server(port, addr=host, registry=metrics.registry)
-    if started is None:  # prometheus-client < 0.20 returns nothing
-        raise RuntimeError("prometheus-client >= 0.20 is required")
-    return started
+def serve(metrics: Metrics, host: str, port: int) -> tuple[ExpositionServer, threading.Thread]:
+    """Start the /metrics endpoint on the configured address only: a bounded server of a page
+    rendered after each publish (viresad/exposition.py)."""
+    server = start_server(metrics.registry, host, port)
+    metrics.on_publish(server.renderer.poke)
+    return server, server.thread
