@@ -208,8 +208,8 @@ def _compose(text: str, source: str) -> tuple[Any, dict[Path_, tuple[int, int]],
             return loader.construct_object(n)
         except yaml.YAMLError:
             raise
-        except (ValueError, TypeError, OverflowError, ArithmeticError) as exc:
-            # e.g. a timestamp 2020-13-45, `!!int` of a word, 5000 digits: not a value
+        except Exception as exc:  # PyYAML's constructors raise what they meet: any is ours
+            # e.g. a timestamp 2020-13-45, `!!int` of a word or of '', 5000 digits
             raise yaml.constructor.ConstructorError(
                 problem=f"cannot read the value {n.value!r:.60}: {exc}", problem_mark=n.start_mark
             ) from None

@@ -171,6 +171,8 @@ def test_an_alias_bomb_is_refused(tmp_path):
         ("? [a, b]\n: 1\n", "a key must be a plain value"),
         ("controller: {p0: 2020-13-45}\n", "cannot read the value '2020-13-45'"),
         ("controller: {p0: !!int xyz}\n", "cannot read the value 'xyz'"),
+        ("controller: {p0: !!int ''}\n", "cannot read the value ''"),
+        ("controller: {clamp_state: !!bool maybe}\n", "cannot read the value 'maybe'"),
         ("controller: {p0: !!python/object:os.system x}\n", "could not determine a constructor"),
         ("controller: {p0: " + "1" * 5000 + "}\n", "cannot read the value"),
         ("backend: fake\n\x00\n", "not valid YAML"),
