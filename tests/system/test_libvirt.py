@@ -22,7 +22,6 @@ import subprocess
 import time
 import uuid as uuidlib
 from collections.abc import Iterator
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -76,12 +75,68 @@ GUEST_XML = """<domain type='qemu'>
 """
 
 
-@dataclass
 class Host:
-    uri: str
-    conn: Any  # a libvirt.virConnect of the test's own
-    folder: Path
-    libvirt: Any
+    """libvirtd in the foreground on a private socket, and a connection of the test's own."""
+
+    def __init__(self, folder: Path, libvirt: Any) -> None:
+        self.folder = folder
+        self.libvirt = libvirt
+        (folder / "run").mkdir(exist_ok=True)
+        self.log = folder / "libvirtd.log"
+        self.conf = folder / "libvirtd.conf"
+        self.conf.write_text(
+            f'unix_sock_dir = "{folder / "run"}"\n'
+            'unix_sock_rw_perms = "0700"\n'
+            'auth_unix_rw = "none"\n'
+            'auth_unix_ro = "none"\n'
+            f'log_outputs = "3:file:{self.log}"\n'
+        )
+        self.uri = f"qemu:///system?socket={folder / 'run' / 'libvirt-sock'}"
+        self.proc: subprocess.Popen | None = None
+        self.conn: Any = None
+
+    def start(self) -> str | None:
+        """Start libvirtd and connect; why it could not, or None."""
+        lv = self.libvirt
+        with open(self.folder / "libvirtd.out", "ab") as out:
+            self.proc = subprocess.Popen(
+                [LIBVIRTD, "--config", str(self.conf), "--pid-file", str(self.folder / "pid")],
+                stdin=subprocess.DEVNULL,
+                stdout=out,
+                stderr=subprocess.STDOUT,
+            )
+        proc = self.proc
+
+        def connect() -> Any:
+            if proc.poll() is not None:
+                return "exited"
+            try:
+                conn = lv.open(self.uri)
+                conn.getCapabilities()  # the QEMU driver is up
+                return conn
+            except lv.libvirtError:
+                return None
+
+        conn = wait_until(connect, 60)
+        if conn is None or conn == "exited":
+            tail = self.log.read_text(errors="replace")[-1500:] if self.log.exists() else ""
+            return f"libvirtd did not come up (exit status {proc.poll()}): {tail}"
+        self.conn = conn
+        return None
+
+    def stop(self) -> None:
+        if self.conn is not None:
+            with contextlib.suppress(self.libvirt.libvirtError):
+                self.conn.close()
+            self.conn = None
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGCONT)  # in case a test froze it
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(20)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
 
     def spin(self, name: str) -> Any:
         """Start a transient guest `name` (a new UUID) whose vCPU spins; wait until it does."""
@@ -107,16 +162,6 @@ def cpu_ns(dom: Any) -> int:
     return int(dom.getCPUStats(True)[0]["cpu_time"])
 
 
-def _stop(proc: subprocess.Popen) -> None:
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(20)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
-
-
 def _kill_leftover_guests(names: list[str]) -> None:
     """QEMU outlives a libvirtd that dies: end the guests of this module by their pid files."""
     for name in names:
@@ -125,51 +170,19 @@ def _kill_leftover_guests(names: list[str]) -> None:
             os.kill(int(pidfile.read_text().strip()), signal.SIGKILL)
 
 
-GUESTS = ["viresad-spin", "viresad-redefined", "viresad-restore"]
+GUESTS = ["viresad-probe", "viresad-spin", "viresad-redefined", "viresad-restore", "viresad-hang"]
 
 
 @pytest.fixture(scope="module")
 def host(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Host]:
     import libvirt
 
-    folder = tmp_path_factory.mktemp("libvirtd")
-    (folder / "run").mkdir()
-    log = folder / "libvirtd.log"
-    conf = folder / "libvirtd.conf"
-    conf.write_text(
-        f'unix_sock_dir = "{folder / "run"}"\n'
-        'unix_sock_rw_perms = "0700"\n'
-        'auth_unix_rw = "none"\n'
-        'auth_unix_ro = "none"\n'
-        f'log_outputs = "3:file:{log}"\n'
-    )
-    uri = f"qemu:///system?socket={folder / 'run' / 'libvirt-sock'}"
-    out = open(folder / "libvirtd.out", "wb")  # noqa: SIM115 - closed after libvirtd ends
-    proc = subprocess.Popen(
-        [LIBVIRTD, "--config", str(conf), "--pid-file", str(folder / "libvirtd.pid")],
-        stdin=subprocess.DEVNULL,
-        stdout=out,
-        stderr=subprocess.STDOUT,
-    )
-    conn = None
+    libvirt.registerErrorHandler(lambda _ctx, _err: None, None)  # raised, not printed
+    h = Host(tmp_path_factory.mktemp("libvirtd"), libvirt)
     try:
-        libvirt.registerErrorHandler(lambda _ctx, _err: None, None)  # errors are raised
-
-        def connect() -> Any:
-            if proc.poll() is not None:
-                return "exited"
-            try:
-                c = libvirt.open(uri)
-                c.getCapabilities()  # the QEMU driver is up
-                return c
-            except libvirt.libvirtError:
-                return None
-
-        conn = wait_until(connect, 60)
-        if conn is None or conn == "exited":
-            tail = log.read_text(errors="replace")[-1500:] if log.exists() else ""
-            pytest.skip(f"libvirtd did not come up ({proc.poll()=}): {tail}")
-        h = Host(uri, conn, folder, libvirt)
+        problem = h.start()
+        if problem is not None:
+            pytest.skip(problem)
         try:
             dom = h.spin("viresad-probe")
         except (libvirt.libvirtError, AssertionError) as exc:
@@ -180,13 +193,11 @@ def host(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Host]:
             pytest.skip(f"libvirt cannot cap guests here (no cgroup cpu controller?): {params}")
         yield h
     finally:
-        if conn not in (None, "exited"):
+        if h.conn is not None:
             with contextlib.suppress(Exception):
-                Host(uri, conn, folder, libvirt).destroy_all()
-                conn.close()
-        _stop(proc)
-        out.close()
-        _kill_leftover_guests([*GUESTS, "viresad-probe"])
+                h.destroy_all()
+        h.stop()
+        _kill_leftover_guests(GUESTS)
 
 
 def make_backend(host: Host) -> Backend:
@@ -314,3 +325,49 @@ def test_the_daemon_caps_a_guest_and_on_exit_restores_the_quota_found(
         assert quota() == 90_000, daemon.lines[-20:]
     finally:
         dom.destroy()
+
+
+def test_a_frozen_then_restarted_libvirtd_costs_polls_not_the_guest(host: Host) -> None:
+    """SIGSTOP on libvirtd: a poll gives up after timeout_s and keeps the guest; after SIGCONT
+    sampling resumes. A libvirtd restart (the guest outlives it): the backend connects again
+    and the guest is the same instance, capped through the new daemon."""
+    dom = host.spin("viresad-hang")
+    uuid = dom.UUIDString()
+    section = {"uri": host.uri, "timeout_s": 2, "keepalive_s": 1}
+    config = build({"backend": "libvirt", "libvirt": section, "sample_period": 1}, "hang")
+    backend, _clock = backends.get("libvirt").create(config)
+
+    def sampled(ref: DomainRef) -> bool:
+        return any(r == ref for f in backend.poll().frames for r, _ in f.usage_pct)
+
+    try:
+        backend.start()
+        ref = ref_of(backend, "viresad-hang")
+        assert host.proc is not None
+        host.proc.send_signal(signal.SIGSTOP)
+        try:
+            t0 = time.monotonic()
+            poll = backend.poll()
+            waited_s = time.monotonic() - t0
+            assert ref in [d.ref for d in poll.domains] and poll.frames == ()
+            assert ("poll", "timeout") in {(e.operation, e.kind) for e in backend.drain_errors()}
+            print(f"\nlibvirt: a poll of the frozen libvirtd returned after {waited_s:.1f} s")
+        finally:
+            host.proc.send_signal(signal.SIGCONT)
+        wait_until(lambda: sampled(ref), 60, "samples after SIGCONT")
+        host.stop()
+        assert host.start() is None
+        dom = host.conn.lookupByUUIDString(uuid)
+        assert dom.isActive()  # QEMU outlived libvirtd
+        wait_until(lambda: sampled(ref), 60, "samples after the restart")
+        backend.set_cap(ref, CAP_PCT)
+        assert (
+            dom.schedulerParametersFlags(host.libvirt.VIR_DOMAIN_AFFECT_LIVE)["global_quota"]
+            == 30_000
+        )
+        kinds = {e.kind for e in backend.drain_errors()}
+        assert kinds <= {"timeout", "read", "spawn"}, kinds
+    finally:
+        backend.close()
+        with contextlib.suppress(host.libvirt.libvirtError):
+            dom.destroy()
