@@ -164,7 +164,9 @@ def import_libvirt() -> Any:
     try:
         return importlib.import_module("libvirt")
     except ImportError as exc:
-        raise ImportError(f"backend libvirt needs libvirt-python: {_INSTALL_HINT} ({exc})") from exc
+        raise ImportError(
+            f"the libvirt backend needs libvirt-python: {_INSTALL_HINT} ({exc})"
+        ) from exc
 
 
 def instance_id(uuid: str, libvirt_id: int) -> int:
