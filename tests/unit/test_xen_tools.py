@@ -24,6 +24,7 @@ from viresad.backends.xen_tools import (
     XlDomain,
     parse_cpupool_list,
     parse_sched_list,
+    parse_sched_listing,
     parse_xl_list,
     parse_xl_listing,
     wrong_scheduler_error,
@@ -676,3 +677,21 @@ def test_a_duplicated_domid_costs_both_rows_their_name_not_the_listing() -> None
     ]
     known = {d.domid: d.name_known for d in listing.domains}
     assert known[0] and list(known.values()).count(False) == 1
+
+
+def test_a_sched_row_of_a_name_with_a_newline_costs_only_that_domain() -> None:
+    text, _ = capture("cap-credit2.txt", "xl sched-credit2")
+    header_at = next(i for i, line in enumerate(text.splitlines()) if line.startswith("Name"))
+    lines = text.splitlines()
+    odd = ["odd", "row".ljust(33) + "    7    256   40"]  # "odd\nrow", domid 7, cap 40
+    text = "\n".join([*lines[: header_at + 2], *odd, *lines[header_at + 2 :]]) + "\n"
+    rows, bad = parse_sched_listing(text)
+    assert [(r.name, r.domid) for r in rows] == [("Domain-0", 0), ("guest1", 1)]
+    assert [e.reason for e in bad] == [
+        "malformed sched row",
+        "row after a malformed one (a name's tail?)",
+    ]
+    with pytest.raises(XenParseError):
+        parse_sched_list(text)  # the strict parser still names the first bad row
+    with pytest.raises(XenParseError):
+        parse_sched_listing("<html>502 Bad Gateway</html>\n")  # no header: not a listing

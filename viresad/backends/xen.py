@@ -44,7 +44,7 @@ from .xen_tools import (
     XentopRow,
     XlDomain,
     parse_cpupool_list,
-    parse_sched_list,
+    parse_sched_listing,
     parse_xl_listing,
     wrong_scheduler_error,
 )
@@ -293,9 +293,20 @@ class XenBackend:
                 argv = [self._xl, command]
                 out = self._run("read_caps", argv)
                 try:
-                    rows = parse_sched_list(out.stdout)
+                    rows, bad = parse_sched_listing(out.stdout)
                 except XenParseError as exc:
                     raise self._parse_error("read_caps", argv, exc, out.stderr) from None
+                if bad:  # skipped and counted: the other domains' caps are still read
+                    self._counters["sched_bad_rows"] += len(bad)
+                    detail = "; ".join(str(e) for e in bad[:3])
+                    self._record(
+                        BackendError(
+                            "read_caps",
+                            "bad_row",
+                            f"{len(bad)} `xl {command}` row(s) skipped: {detail}",
+                            tuple(argv),
+                        )
+                    )
                 for row in rows:
                     dom = self._by_domid.get(row.domid)
                     if dom is not None and dom.name == row.name and self._is_unique(dom):

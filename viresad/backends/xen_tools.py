@@ -28,6 +28,7 @@ __all__ = [
     "XlListing",
     "parse_cpupool_list",
     "parse_sched_list",
+    "parse_sched_listing",
     "parse_xl_list",
     "parse_xl_listing",
     "wrong_scheduler_error",
@@ -316,11 +317,25 @@ def parse_cpupool_list(text: str) -> dict[str, str]:
 
 
 def parse_sched_list(text: str) -> list[SchedRow]:
-    """Parse `xl sched-credit[2]` with no arguments or with `-d X` (no output is valid)."""
+    """Parse `xl sched-credit[2]` with no arguments or with `-d X` (no output is valid);
+    any bad row raises."""
+    rows, bad = parse_sched_listing(text)
+    if bad:
+        raise bad[0]
+    return rows
+
+
+def parse_sched_listing(text: str) -> tuple[list[SchedRow], list[XenParseError]]:
+    """Parse `xl sched-credit[2]` row by row: (the rows, the bad rows skipped). As in
+    parse_xl_listing, the row right after a bad one may be the tail of a name with a
+    newline: it is skipped too (a cap read under a fragment of a name is never used).
+    Output with bad rows and no Name/ID/Weight/Cap header at all is not a listing: raises."""
     rows: list[SchedRow] = []
+    bad: list[XenParseError] = []
     pool: str | None = None
     sched: str | None = None
-    header_seen = False
+    header_seen = any_header = False
+    after_bad = False
     for idx, raw in enumerate(_lines(text)):
         line = raw.rstrip()
         if not line.strip():
@@ -330,15 +345,22 @@ def parse_sched_list(text: str) -> list[SchedRow]:
             pool = m["pool"]
             sched = "credit" if m["credit"] else "credit2" if m["credit2"] else None
             header_seen = False
+            after_bad = False
             continue
         if tuple(line.split()) == _SCHED_HEADER:
-            header_seen = True
+            header_seen = any_header = True
+            after_bad = False
             continue
         r = _SCHED_ROW.fullmatch(line)
-        if r is None:
-            raise XenParseError(idx + 1, raw, "malformed sched row")
-        if not header_seen:
-            raise XenParseError(idx + 1, raw, "row before the Name/ID/Weight/Cap header")
+        if r is None or not header_seen:
+            why = "malformed sched row" if r is None else "row before the Name/ID/Weight/Cap header"
+            bad.append(XenParseError(idx + 1, raw, why))
+            after_bad = True
+            continue
+        if after_bad:
+            bad.append(XenParseError(idx + 1, raw, "row after a malformed one (a name's tail?)"))
+            after_bad = False
+            continue
         rows.append(
             SchedRow(
                 name=r["name"].strip(),
@@ -349,7 +371,9 @@ def parse_sched_list(text: str) -> list[SchedRow]:
                 scheduler=sched,
             )
         )
-    return rows
+    if bad and not any_header:
+        raise bad[0]
+    return rows, bad
 
 
 def wrong_scheduler_error(stderr: str) -> bool:
