@@ -34,13 +34,14 @@ from viresad.config import (
 from viresad.daemon import make_backend
 from viresad.declare import declaration, setting
 
-BUILTIN = ("xen", "fake", "cgroup")
+# the names of the built-in modules: a new backend adds its module there, not here
+BUILTIN = tuple(module.rpartition(".")[2] for module in backends.BUILTIN)
 
 
 def test_builtin_backends_are_registered_in_order() -> None:
     assert backends.names() == BUILTIN
     assert [spec.name for spec in backends.specs()] == list(BUILTIN)
-    with pytest.raises(KeyError, match="registered: xen, fake, cgroup"):
+    with pytest.raises(KeyError, match=f"registered: {', '.join(BUILTIN)}"):
         backends.get("hyperv")
 
 
