@@ -412,6 +412,7 @@ def apply_targets(
     deadline: float | None,
     workers: int = EXIT_WORKERS,
     in_force: Mapping[DomainRef, int] | None = None,
+    label: str = "on_exit",
 ) -> ExitResult:
     """Write `targets` in parallel until `deadline`; each one's outcome, logged per domain."""
     t0 = time.monotonic()
@@ -432,11 +433,12 @@ def apply_targets(
             done.append(ref)
         else:
             failed[ref] = str(exc)
-            log.error("on_exit %s: %s (domid %d): %s", mode, ref.name, ref.domid, exc)
+            log.error("%s %s: %s (domid %d): %s", label, mode, ref.name, ref.domid, exc)
     left = tuple(sorted(r for r in todo if r not in outcomes))
     if targets:
         log.info(
-            "on_exit %s: %d of %d domain(s) done in %.2f s%s%s",
+            "%s %s: %d of %d domain(s) done in %.2f s%s%s",
+            label,
             mode,
             len(done),
             len(targets),

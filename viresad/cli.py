@@ -10,7 +10,8 @@ from dataclasses import fields, replace
 from pathlib import Path
 
 from viresad import __version__
-from viresad.backends.base import BackendError
+from viresad.backends.base import Backend, BackendError, DomainRef
+from viresad.caps import ExitResult
 from viresad.config import Config, ConfigError, load
 from viresad.declare import declaration, default, scalar
 from viresad.params import FILTERS, FilterParams, GroupSpec, group_params
@@ -271,10 +272,36 @@ def _run_experiment(args: argparse.Namespace) -> int:
     return 0
 
 
+RESTORE_CHUNK = 16  # writes between two polls: Xen refuses writes on a mapping 30 s old
+
+
+def _apply_in_chunks(
+    backend: Backend, mode: str, targets: Mapping[DomainRef, int], caps: Mapping[DomainRef, int]
+) -> ExitResult:
+    """apply_targets a chunk at a time, polling between chunks (which refreshes the
+    backend's name <-> domid mapping), without a deadline: each call has its timeout."""
+    from viresad.caps import apply_targets
+
+    items = list(targets.items())
+    done: list[DomainRef] = []
+    failed: dict[DomainRef, str] = {}
+    for i in range(0, len(items), RESTORE_CHUNK):
+        part = apply_targets(
+            backend, mode, dict(items[i : i + RESTORE_CHUNK]), None, in_force=caps, label="viresad"
+        )
+        done += part.done
+        failed.update(part.failed)
+        try:
+            backend.poll()
+        except BackendError as err:
+            print(f"viresad: warning: {mode}: {err}", file=sys.stderr)
+    return ExitResult(mode, tuple(done), failed)
+
+
 def _run_state_command(mode: str, config_path: str) -> int:
     """`viresad restore|uncap`: apply the state file's originals (or no cap) to the domains
     viresad capped, for an operator removing viresad. 0 when every one is done."""
-    from viresad.caps import apply_targets, exit_targets
+    from viresad.caps import exit_targets
     from viresad.daemon import make_backend, setup_logging
     from viresad.state import Identity, StateStore
 
@@ -311,7 +338,7 @@ def _run_state_command(mode: str, config_path: str) -> int:
             print(f"viresad {mode}: {ref.name} (domid {ref.domid}): gone, nothing to do")
         present = [e for r, e in entries.items() if r in caps]
         targets = exit_targets(mode, present)
-        result = apply_targets(backend, mode, targets, deadline=None, in_force=caps)
+        result = _apply_in_chunks(backend, mode, targets, caps)
     finally:
         backend.close()
     for ref in result.done:

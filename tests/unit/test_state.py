@@ -7,6 +7,7 @@ from dataclasses import replace
 import pytest
 
 from viresad.backends.base import DomainRef
+from viresad.config import Config, ConfigError, build
 from viresad.state import (
     SCHEMA,
     VERSION,
@@ -150,3 +151,14 @@ def test_a_save_that_fails_is_reported_not_raised(tmp_path, caplog):
 
 def test_entry_identity_is_name_and_domid():
     assert WEB.ref == DomainRef("web 1", 3)
+
+
+@pytest.mark.parametrize("value", ["state.json", "./lib/state.json", "var/lib/viresad/x"])
+def test_a_relative_state_file_is_refused(value):
+    with pytest.raises(ConfigError) as exc:
+        build({"state_file": value}, "host.yaml")
+    assert exc.value.problems == [
+        f"host.yaml:1:1: state_file: must be an absolute path or \"\", got '{value}'"
+    ]
+    assert build({"state_file": ""}, "t").state_file == ""
+    assert Config().state_file == "/var/lib/viresad/state.json"

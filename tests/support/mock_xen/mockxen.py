@@ -3,8 +3,8 @@
 Both mocks reproduce the output formats and error texts of Xen 4.17's tools (see
 docs/xen-tools.md and tests/data/xen/) and are driven by a JSON state file whose path
 is in $VIRESAD_MOCK_XEN_STATE. The state is re-read on every `xl` call and before every
-`xentop` frame, so a test may change it while the daemon runs. Only json, os, signal,
-sys and time are imported, to keep start-up fast.
+`xentop` frame, so a test may change it while the daemon runs. Only fcntl, json, os,
+signal, sys and time are imported, to keep start-up fast.
 
 State schema (every key but `domains` is optional)::
 
@@ -48,6 +48,7 @@ every Nth matching call, `times` N at most N times.
 
 from __future__ import annotations
 
+import fcntl
 import json
 import os
 import signal
@@ -412,14 +413,20 @@ def xl_sched(state: dict, spath: str, sched: str, args: list[str]) -> tuple[int,
         )
         return 1, b"", err + failed
     if weight != -1 or cap != -1:
-        fresh = read_state(spath)  # read-modify-write as late as possible
-        target = find_by_domid(fresh, domid)
-        if target is not None:
-            if weight != -1:
-                target["weight"] = weight
-            if cap != -1:
-                target["cap"] = cap
-            write_state(spath, fresh)
+        # read-modify-write as late as possible, one xl at a time (parallel writes lose none)
+        lock = os.open(spath + ".lock", os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX)
+            fresh = read_state(spath)
+            target = find_by_domid(fresh, domid)
+            if target is not None:
+                if weight != -1:
+                    target["weight"] = weight
+                if cap != -1:
+                    target["cap"] = cap
+                write_state(spath, fresh)
+        finally:
+            os.close(lock)
     return 0, b"", ""
 
 
