@@ -30,7 +30,11 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 from prometheus_client import CollectorRegistry, generate_latest
-from prometheus_client.exposition import CONTENT_TYPE_PLAIN_0_0_4
+
+try:
+    from prometheus_client.exposition import CONTENT_TYPE_PLAIN_0_0_4
+except ImportError:  # prometheus-client < 0.23 (Debian 12 ships 0.16), where LATEST is 0.0.4
+    from prometheus_client.exposition import CONTENT_TYPE_LATEST as CONTENT_TYPE_PLAIN_0_0_4
 
 log = logging.getLogger(__name__)
 

@@ -127,12 +127,15 @@ class Chroot:
         return self.root / inside.lstrip("/")
 
 
-def apt_install(ch: Chroot, deb_inside: str) -> subprocess.CompletedProcess:
-    args = ("apt-get", "install", "-y", "-q", "--no-install-recommends", deb_inside)
+def apt_install(ch: Chroot, *packages: str) -> subprocess.CompletedProcess:
+    args = ("apt-get", "install", "-y", "-q", "--no-install-recommends", *packages)
     done = ch.run(*args, timeout_s=600)
     if done.returncode != 0:  # the cached lists predate a point release: refresh, retry
         ch.run("apt-get", "update", "-q", timeout_s=300)
         done = ch.run(*args, timeout_s=600)
+    for fetched in ch.path("/var/cache/apt/archives").glob("*.deb"):  # the next run's cache
+        if not (CACHE / "archives" / fetched.name).exists():
+            shutil.copy(fetched, CACHE / "archives")
     return done
 
 
@@ -152,9 +155,8 @@ def chroot(tmp_path_factory) -> Iterator[Chroot]:
     unpacked = run([shutil.which("tar"), "-C", str(root), "-xf", str(base_rootfs())], 600)
     assert unpacked.returncode == 0, unpacked.stderr
     shutil.copy("/etc/resolv.conf", root / "etc" / "resolv.conf")
-    archives = CACHE / "archives"
-    archives.mkdir(parents=True, exist_ok=True)
-    for cached in archives.glob("*.deb"):
+    (CACHE / "archives").mkdir(parents=True, exist_ok=True)
+    for cached in (CACHE / "archives").glob("*.deb"):
         shutil.copy(cached, root / "var" / "cache" / "apt" / "archives")
     shutil.copy(deb, root / "tmp" / deb.name)
     proc = root / "proc"
@@ -165,9 +167,6 @@ def chroot(tmp_path_factory) -> Iterator[Chroot]:
         ch = Chroot(root, deb, simulated=sim.stdout + sim.stderr)
         done = apt_install(ch, f"/tmp/{deb.name}")
         assert done.returncode == 0, f"apt-get install failed:\n{done.stdout}\n{done.stderr}"
-        for fetched in (root / "var" / "cache" / "apt" / "archives").glob("*.deb"):
-            if not (archives / fetched.name).exists():
-                shutil.copy(fetched, archives)
         yield ch
     finally:
         if mounted and run(["umount", str(proc)], 30).returncode != 0:
@@ -291,6 +290,40 @@ def test_daemon_runs_on_debian12_libraries(chroot):
     assert 'viresad_domain_cap_cpus{domain="web"}' in body, log
     assert daemon.returncode == 0, log
     assert "_created" not in body  # the switch that prometheus-client 0.16 has no function for
+
+
+def test_unit_tests_pass_on_debian12_libraries(chroot):
+    """tests/unit against the installed package on Debian 12's numpy 1.24, prometheus-client
+    0.16, psutil 5.9, yaml 6.0, with Debian's pytest and hypothesis. Not test_architecture.py:
+    ruff and import-linter are development tools, not Debian 12 packages."""
+    fetched = apt_install(chroot, "python3-pytest", "python3-hypothesis")
+    assert fetched.returncode == 0, fetched.stdout + fetched.stderr
+    src = chroot.path("/tmp/src")
+    skip = {".git", ".venv", "dist", "build", "viresad", "viresad.egg-info"}
+    for item in REPO.iterdir():
+        if item.name not in skip and item.is_dir():
+            shutil.copytree(item, src / item.name, ignore=shutil.ignore_patterns("__pycache__"))
+        elif item.is_file():
+            shutil.copy(item, src / item.name)
+    where = chroot.ok(
+        "/usr/bin/env", "-C", "/tmp/src", "python3", "-c", "import viresad as v; print(v.__file__)"
+    )
+    assert where.strip() == "/usr/lib/python3/dist-packages/viresad/__init__.py"
+    done = chroot.run(
+        "/usr/bin/env",
+        "-C",
+        "/tmp/src",
+        "python3",
+        "-m",
+        "pytest",
+        "-q",
+        "-p",
+        "no:cacheprovider",
+        "tests/unit",
+        "--ignore=tests/unit/test_architecture.py",
+        timeout_s=900,
+    )
+    assert done.returncode == 0, done.stdout[-6000:] + done.stderr[-2000:]
 
 
 def test_conffile_kept_on_reinstall_removed_on_purge(chroot):
