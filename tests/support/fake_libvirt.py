@@ -299,6 +299,7 @@ def module(host: FakeHost) -> types.ModuleType:
         return conn
 
     mod.open = open_
+    mod.registerErrorHandler = lambda f, ctx: host.calls.append(("registerErrorHandler", (f,)))
     mod.virEventRegisterDefaultImpl = lambda: 0
     mod.virEventRunDefaultImpl = lambda: stop.wait(1.0) and 0
     return mod

@@ -369,6 +369,28 @@ def test_hung_calls_are_bounded_then_fail_at_once():
         assert time.monotonic() < deadline, errors
 
 
+def test_read_caps_stops_at_a_connection_that_hangs():
+    env = Env(timeout_s=0.1)
+    for name in ("a", "b", "c"):
+        env.host.run(name, 50)
+    b = env.backend()
+    b.start()
+    b.poll()
+    env.host.hang("lookupByUUIDString")
+    try:
+        assert b.read_caps() == {}
+        assert [(e.operation, e.kind) for e in b.drain_errors()] == [("read_caps", "timeout")]
+    finally:
+        env.host.release()
+
+
+def test_libvirt_errors_are_not_printed_by_libvirt_itself():
+    env = Env()
+    env.backend().start()
+    [(_name, (handler,))] = [c for c in env.host.calls if c[0] == "registerErrorHandler"]
+    assert handler(None, ("error",)) is None
+
+
 def test_keepalive_is_set_when_asked():
     env = Env(keepalive_s=7)
     env.host.run("web", 50)
@@ -423,7 +445,7 @@ def test_section_keys_reach_the_backend(monkeypatch):
     expected = LibvirtConfig(uri="qemu+ssh://kvm1/system", cap_mode="vcpu", keepalive_s=0)
     assert backend.config == expected
     backend.start()
-    assert host.calls[0] == ("open", ("qemu+ssh://kvm1/system",))
+    assert ("open", ("qemu+ssh://kvm1/system",)) in host.calls
     assert set(backends.get("libvirt").restart_keys) == set(LibvirtConfig.__dataclass_fields__)
 
 

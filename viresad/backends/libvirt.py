@@ -254,6 +254,17 @@ def _start_event_loop(libvirt: Any) -> None:
         _event_loops.add(id(libvirt))
 
 
+def _quiet(libvirt: Any) -> None:
+    """No copy of each error on stderr (libvirt's default handler): they are raised, and the
+    daemon counts and logs them."""
+    with _event_loop_lock:
+        libvirt.registerErrorHandler(_ignore_error, None)
+
+
+def _ignore_error(_ctx: object, _err: object) -> None:
+    return None
+
+
 # --- error mapping --------------------------------------------------------------------------
 
 _KIND_BY_CODE = {
@@ -376,6 +387,8 @@ class LibvirtBackend:
                     caps[inst.ref] = self._cap_of(params, inst)
                 except BackendError as exc:
                     self._record(exc)
+                    if exc.kind in ("timeout", "spawn"):
+                        break  # the connection is gone: the other domains would wait too
             return caps
 
     def set_cap(self, domain: DomainRef, cap_pct: int) -> None:
@@ -468,6 +481,7 @@ class LibvirtBackend:
         lv, cfg = self._lv, self.config
 
         def connect() -> Any:
+            _quiet(lv)
             if cfg.keepalive_s > 0:
                 _start_event_loop(lv)
             conn = lv.open(cfg.uri)
