@@ -199,6 +199,8 @@ class StateStore:
     def load(self) -> None:
         if self.path is None:
             return
+        for tmp in self.path.parent.glob(f".{self.path.name}.tmp-*"):  # a save killed midway
+            tmp.unlink(missing_ok=True)
         try:
             with open(self.path, "rb") as fh:
                 data = fh.read(MAX_BYTES + 1)

@@ -40,6 +40,14 @@ def test_entries_survive_a_new_process_and_the_file_is_private(tmp_path):
     assert [p.name for p in tmp_path.iterdir()] == ["state.json"]  # no temp file left
 
 
+def test_a_save_killed_midway_leaves_the_old_file_and_its_temp_file_goes(tmp_path):
+    path = tmp_path / "state.json"
+    saved(path, WEB)
+    (tmp_path / ".state.json.tmp-123-456").write_text('{"half": ')  # kill -9 during a save
+    assert StateStore.open(path, HERE).entries() == {WEB.ref: WEB}
+    assert [p.name for p in tmp_path.iterdir()] == ["state.json"]
+
+
 def test_save_replaces_the_file_whole_and_skips_identical_saves(tmp_path):
     path = tmp_path / "state.json"
     store = saved(path, WEB)
