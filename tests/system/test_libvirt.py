@@ -61,7 +61,7 @@ GUEST_XML = """<domain type='qemu'>
   <name>{name}</name>
   <uuid>{uuid}</uuid>
   <memory unit='MiB'>32</memory>
-  <vcpu>1</vcpu>
+  <vcpu>{vcpus}</vcpu>
   <os><type arch='x86_64' machine='pc'>hvm</type><boot dev='hd'/></os>
   <devices>
     <emulator>{qemu}</emulator>
@@ -138,15 +138,16 @@ class Host:
                 self.proc.kill()
                 self.proc.wait()
 
-    def spin(self, name: str) -> Any:
-        """Start a transient guest `name` (a new UUID) whose vCPU spins; wait until it does."""
+    def spin(self, name: str, vcpus: int = 1) -> Any:
+        """Start a transient guest `name` (a new UUID) whose first vCPU spins (the others stay
+        halted, as the BIOS leaves them); wait until it does."""
         image = self.folder / "spin.img"
         if not image.exists():
             sector = bytearray(4096)
             sector[0:2] = b"\xeb\xfe"  # jmp $
             sector[510:512] = b"\x55\xaa"  # the boot signature
             image.write_bytes(bytes(sector))
-        xml = GUEST_XML.format(name=name, uuid=uuidlib.uuid4(), qemu=QEMU, image=image)
+        xml = GUEST_XML.format(name=name, uuid=uuidlib.uuid4(), qemu=QEMU, image=image, vcpus=vcpus)
         dom = self.conn.createXML(xml, 0)
         start = cpu_ns(dom)
         wait_until(lambda: cpu_ns(dom) - start > 5e8, 60, f"{name} burning CPU")
@@ -170,7 +171,14 @@ def _kill_leftover_guests(names: list[str]) -> None:
             os.kill(int(pidfile.read_text().strip()), signal.SIGKILL)
 
 
-GUESTS = ["viresad-probe", "viresad-spin", "viresad-redefined", "viresad-restore", "viresad-hang"]
+GUESTS = [
+    "viresad-probe",
+    "viresad-spin",
+    "viresad-vcpus",
+    "viresad-redefined",
+    "viresad-restore",
+    "viresad-hang",
+]
 
 
 @pytest.fixture(scope="module")
@@ -256,6 +264,36 @@ def test_a_spinning_guest_capped_at_30_reads_30(host: Host) -> None:
         assert backend.read_caps()[ref] == 0
         assert dom.schedulerParametersFlags(host.libvirt.VIR_DOMAIN_AFFECT_LIVE)["global_quota"] < 0
         assert backend.drain_errors() == []
+    finally:
+        backend.close()
+        dom.destroy()
+
+
+def test_vcpu_mode_gives_one_busy_vcpu_of_two_half_the_cap(host: Host) -> None:
+    """cap_mode: vcpu on a 2-vCPU guest whose one vCPU spins: vcpu_quota = cap / 2 on each,
+    so the busy vCPU gets half the cap (the limitation docs/operating.md describes)."""
+    dom = host.spin("viresad-vcpus", vcpus=2)
+    section = {"uri": host.uri, "cap_mode": "vcpu"}
+    config = build({"backend": "libvirt", "libvirt": section, "sample_period": 1}, "vcpu")
+    backend, _clock = backends.get("libvirt").create(config)
+    try:
+        backend.start()
+        ref = ref_of(backend, "viresad-vcpus")
+        assert [d.max_vcpus for d in backend.poll().domains if d.ref == ref] == [2]
+        backend.set_cap(ref, 60)
+        live = dom.schedulerParametersFlags(host.libvirt.VIR_DOMAIN_AFFECT_LIVE)
+        assert (live["vcpu_quota"], live["vcpu_period"], live["global_quota"]) == (
+            30_000,
+            100_000,
+            -1,
+        )
+        assert backend.read_caps()[ref] == 60
+        capped, own = mean_usage(backend, dom, ref, 8)
+        print(f"\nlibvirt: cap_mode vcpu, 2 vCPUs (one busy), cap 60: {capped:.1f} % ({own:.1f} %)")
+        assert capped <= 30 + TOLERANCE_PCT
+        backend.remove_cap(ref)
+        live = dom.schedulerParametersFlags(host.libvirt.VIR_DOMAIN_AFFECT_LIVE)
+        assert live["vcpu_quota"] < 0 and backend.read_caps()[ref] == 0
     finally:
         backend.close()
         dom.destroy()
