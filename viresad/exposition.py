@@ -47,6 +47,7 @@ MAX_AGE_S = 1.0  # a page older than this is rendered anew for the next scrape
 RENDER_WAIT_S = 2.0  # a scrape waits this long for a new page, then takes the last one
 MAX_HEAD_BYTES = 8192  # a request head longer than this is refused (431)
 GZIP_LEVEL = 6  # 1,000 domains: 357 kB -> 22 kB in 1.3 ms (level 9: 3.9 ms, same size)
+LINGER_S = 2.0  # after the response, for the client to close its side
 STOP_TIMEOUT_S = 2.0  # to wait for each thread at shutdown
 RENDER_ERROR_LOG_EVERY_S = 60.0
 
@@ -54,6 +55,14 @@ _INDEX = (
     b"<html><head><title>viresad</title></head><body>"
     b'<h1>viresad</h1><p><a href="/metrics">Metrics</a></p></body></html>\n'
 )
+
+
+@dataclass(frozen=True)
+class Limits:
+    max_connections: int = MAX_CONNECTIONS
+    backlog: int = BACKLOG
+    request_timeout_s: float = REQUEST_TIMEOUT_S
+    write_timeout_s: float = WRITE_TIMEOUT_S
 
 
 @dataclass(frozen=True)
@@ -236,17 +245,11 @@ class ExpositionServer:
         renderer: Renderer,
         host: str,
         port: int,
-        *,
-        max_connections: int = MAX_CONNECTIONS,
-        backlog: int = BACKLOG,
-        request_timeout_s: float = REQUEST_TIMEOUT_S,
-        write_timeout_s: float = WRITE_TIMEOUT_S,
+        limits: Limits,
     ) -> None:
         self.renderer = renderer
-        self._max_connections = max_connections
-        self._request_timeout_s = request_timeout_s
-        self._write_timeout_s = write_timeout_s
-        self._sock = _listen(host, port, backlog)
+        self.limits = limits
+        self._sock = _listen(host, port, limits.backlog)
         self.server_address = self._sock.getsockname()
         self.server_port: int = self.server_address[1]
         self._loop = asyncio.new_event_loop()
@@ -287,7 +290,7 @@ class ExpositionServer:
 
     async def _serve(self) -> None:
         loop = asyncio.get_running_loop()
-        slots = asyncio.Semaphore(self._max_connections)
+        slots = asyncio.Semaphore(self.limits.max_connections)
         tasks: set[asyncio.Task[None]] = set()
         try:
             while True:
@@ -313,7 +316,7 @@ class ExpositionServer:
         try:
             conn.setblocking(False)
             try:
-                head = await asyncio.wait_for(self._read_head(conn), self._request_timeout_s)
+                head = await asyncio.wait_for(self._read_head(conn), self.limits.request_timeout_s)
                 request = parse_head(head)
                 page = await self._page() if request.path == "/metrics" else self.renderer.page
                 out = respond(request, page)
@@ -321,8 +324,11 @@ class ExpositionServer:
                 out = _error(exc.status)
             except TimeoutError:
                 return  # slowloris, or a client that connected and said nothing
-            await asyncio.wait_for(loop.sock_sendall(conn, out), self._write_timeout_s)
+            await asyncio.wait_for(loop.sock_sendall(conn, out), self.limits.write_timeout_s)
             conn.shutdown(socket.SHUT_WR)
+            # Read to the client's close: closing with its bytes unread (a stray CRLF, a body)
+            # would reset the connection and lose the end of the page still in our buffer.
+            await asyncio.wait_for(_drain(loop, conn), LINGER_S)
         except (OSError, TimeoutError):
             pass  # the client went away or stopped reading: nothing to tell it
         finally:
@@ -364,6 +370,11 @@ class ExpositionServer:
         return buf[: buf.index(b"\r\n\r\n")]
 
 
+async def _drain(loop: asyncio.AbstractEventLoop, conn: socket.socket) -> None:
+    while await loop.sock_recv(conn, 4096):
+        pass
+
+
 def _resolve(fut: asyncio.Future[Page], page: Page) -> None:
     if not fut.done():
         fut.set_result(page)
@@ -391,9 +402,9 @@ def start_server(
     host: str,
     port: int,
     max_age_s: float = MAX_AGE_S,
-    **limits: float,
+    limits: Limits | None = None,
 ) -> ExpositionServer:
     """Render once, then serve; the caller pokes `server.renderer` when a snapshot is out."""
-    server = ExpositionServer(Renderer(registry, max_age_s), host, port, **limits)  # type: ignore[arg-type]
+    server = ExpositionServer(Renderer(registry, max_age_s), host, port, limits or Limits())
     server.start()
     return server

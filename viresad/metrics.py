@@ -255,7 +255,7 @@ class Metrics:
     _listeners: tuple[Callable[[Snapshot], None], ...] = ()
 
     def on_publish(self, listener: Callable[[Snapshot], None]) -> None:
-        """Call `listener` after each publish (the /metrics renderer: render the new page)."""
+        """Call `listener` after each publish (the /metrics page: stale from now)."""
         self._listeners = (*self._listeners, listener)
 
     def publish(self, snapshot: Snapshot) -> None:
@@ -314,8 +314,8 @@ def describe_interval(snap: Snapshot, measured: int, duration_s: float) -> str:
 
 
 def serve(metrics: Metrics, host: str, port: int) -> tuple[ExpositionServer, threading.Thread]:
-    """Start the /metrics endpoint on the configured address only: a bounded server of a page
-    rendered after each publish (viresad/exposition.py)."""
+    """Start the /metrics endpoint on the configured address only: a bounded server of a
+    pre-rendered page, renewed for a new snapshot or after a second (viresad/exposition.py)."""
     server = start_server(metrics.registry, host, port)
     metrics.on_publish(server.renderer.poke)
     return server, server.thread

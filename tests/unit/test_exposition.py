@@ -6,6 +6,7 @@ import gzip
 import logging
 import socket
 import threading
+import time
 from collections.abc import Iterator
 
 import pytest
@@ -16,7 +17,14 @@ from prometheus_client.registry import Collector
 from support.daemon_proc import wait_until
 
 from viresad import __version__
-from viresad.exposition import ExpositionServer, Renderer, parse_head, start_server
+from viresad.exposition import (
+    MAX_AGE_S,
+    ExpositionServer,
+    Limits,
+    Renderer,
+    parse_head,
+    start_server,
+)
 from viresad.metrics import DomainStatus, Metrics, Snapshot, serve
 
 
@@ -60,8 +68,12 @@ class Counting(Collector):
 def server():
     started: list[ExpositionServer] = []
 
-    def start(registry: CollectorRegistry | None = None, **limits: float) -> ExpositionServer:
-        srv = start_server(registry or CollectorRegistry(), "127.0.0.1", 0, **limits)  # type: ignore[arg-type]
+    def start(
+        registry: CollectorRegistry | None = None, max_age_s: float = MAX_AGE_S, **limits: float
+    ) -> ExpositionServer:
+        srv = start_server(
+            registry or CollectorRegistry(), "127.0.0.1", 0, max_age_s, Limits(**limits)
+        )
         started.append(srv)
         return srv
 
@@ -239,7 +251,7 @@ def test_connections_over_the_limit_wait_and_the_accepted_are_not_hurt(server):
 
 
 def test_shutdown_with_clients_connected_stops_the_threads_and_frees_the_port():
-    srv = start_server(CollectorRegistry(), "127.0.0.1", 0, request_timeout_s=60)
+    srv = start_server(CollectorRegistry(), "127.0.0.1", 0, limits=Limits(request_timeout_s=60))
     port = srv.server_port
     idle = socket.create_connection(("127.0.0.1", port), timeout=10)
     wait_until(lambda: srv.connections == 1, 10, "accepted")
@@ -282,3 +294,29 @@ def test_process_series_are_refreshed_at_render_time():
         assert get(srv.server_port)[1] != first
     finally:
         srv.shutdown()
+
+
+class Big(Collector):
+    def collect(self) -> Iterator[GaugeMetricFamily]:
+        fam = GaugeMetricFamily(
+            "viresad_test_big", "A page larger than the socket buffers.", labels=["i"]
+        )
+        for i in range(40_000):
+            fam.add_metric([f"{i:064d}"], float(i))
+        yield fam
+
+
+def test_bytes_after_the_head_do_not_cut_the_page_short(server):
+    registry = CollectorRegistry()
+    registry.register(Big())
+    srv = server(registry, max_age_s=3600)
+    with socket.create_connection(("127.0.0.1", srv.server_port), timeout=10) as s:
+        s.sendall(b"GET /metrics HTTP/1.1\r\nHost: x\r\n\r\n")
+        assert s.recv(12, socket.MSG_PEEK) == b"HTTP/1.1 200"  # the head was read
+        s.sendall(b"\r\nstray bytes the server never reads")
+        time.sleep(0.5)  # a slow reader: the end of the page waits in the server's buffer
+        data = b""
+        while chunk := s.recv(65536):
+            data += chunk
+    head, _, body = data.partition(b"\r\n\r\n")
+    assert len(body) == int(header(head, "Content-Length")) > 3_000_000
