@@ -104,7 +104,7 @@ class Renderer:
         self._logged_at = -RENDER_ERROR_LOG_EVERY_S
         self.published = 0  # snapshots published (poke)
         self._rendered = 0  # the value of `published` when the last render started
-        self._rendered_at_s = 0.0  # when the last render (even a failed one) started
+        self._rendered_at_s = 0.0  # when the last render (even a failed one) ended
         self.renders = 0
         self.page = self.render_now()  # the first scrape finds a page
 
@@ -131,7 +131,8 @@ class Renderer:
             if started_s - self._logged_at >= RENDER_ERROR_LOG_EVERY_S:
                 self._logged_at = started_s
                 log.exception("rendering /metrics failed; serving the last good page")
-        self._rendered, self._rendered_at_s = published, started_s  # after the page: see fresh()
+        # After the page (see fresh()); from the end, so a slow render is not redone at once.
+        self._rendered, self._rendered_at_s = published, time.monotonic()
         return self.page
 
     def _render(self, started_s: float) -> Page:
