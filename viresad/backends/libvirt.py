@@ -57,7 +57,9 @@ libvirt's error code: no such domain, not running -> not_found; access or authen
 denied -> permission; unsupported operation or argument -> unsupported; operation or
 agent timeout, and our own deadline -> timeout; a connection that cannot be opened ->
 spawn; any other -> read (poll, read_caps) or write (set_cap, remove_cap). During polling
-they are recorded for `drain_errors()`, never raised.
+(and per domain in `read_caps`, which stops at a timeout) they are recorded for
+`drain_errors()`, never raised. libvirt's default handler, which prints every error on
+stderr, is replaced by one that does nothing: the errors are raised and counted instead.
 
 Configuration: `LibvirtConfig`, the `libvirt:` section (registered as backend "libvirt" at
 the end of this module).
