@@ -332,7 +332,11 @@ def test_conffile_kept_on_reinstall_removed_on_purge(chroot):
     conf.write_text(conf.read_text().replace("dry_run: true ", "dry_run: false"))
     chroot.ok("dpkg", "-i", f"/tmp/{chroot.deb.name}")
     assert "dry_run: false" in conf.read_text()
+    state = chroot.path("/var/lib/viresad/state.json")  # systemd creates the folder on a Dom0
+    state.parent.mkdir(mode=0o700)
+    state.write_text("{}")
     chroot.ok("apt-get", "purge", "-y", "-q", "viresad")
     assert not conf.exists()
+    assert not state.parent.exists()
     assert not chroot.path("/usr/bin/viresad").exists()
     assert not chroot.path("/etc/systemd/system/multi-user.target.wants/viresad.service").exists()
