@@ -5,7 +5,7 @@ import re
 from datetime import datetime
 
 import pytest
-from support.xen_faults import INTERVAL_S, LONG, run_faults
+from support.xen_faults import BAD_RELOADS, INTERVAL_S, LONG, run_bad_inputs, run_faults
 
 
 @pytest.fixture(scope="module")
@@ -73,3 +73,41 @@ def test_errors_are_logged_once_per_kind_per_minute_with_details(fault_run):
     detail = next(line for line in fault_run.log if " ERROR list/exit_status" in line)
     assert "mock_xen/xl list -c" in detail and "exit 1" in detail
     assert "xencall: error" in detail  # the tool's stderr
+
+
+# --- one bad input never stops control of the others (issue 12) ---------------------------
+
+
+@pytest.fixture(scope="module")
+def bad_input_run(tmp_path_factory):
+    return run_bad_inputs(tmp_path_factory.mktemp("bad-inputs"))
+
+
+def test_the_other_guests_stay_controlled_while_one_input_is_bad(bad_input_run):
+    run = bad_input_run
+    assert [c.label for c in run.cases if not (c.alive and c.recovered)] == []
+    assert len(run.cases) == 3 + len(BAD_RELOADS)
+    assert run.exit_code == 0
+    assert run.violations == []  # never a write to the newline guest (domid 7), never out of bounds
+
+
+def test_a_guest_with_an_absurd_sample_keeps_its_cap_and_is_counted(bad_input_run):
+    before, during = bad_input_run.long_caps[:2]
+    assert before is not None and during == before  # its cap stayed in force
+    assert re.search(
+        r'viresad_samples_rejected_total\{reason="not_finite"\} [1-9]', bad_input_run.metrics_text
+    )
+
+
+def test_a_bad_xl_list_row_is_counted_not_fatal(bad_input_run):
+    text = bad_input_run.metrics_text
+    assert re.search(r'viresad_backend_errors_total\{kind="bad_row",operation="list"\} [1-9]', text)
+    assert "odd" not in "".join(re.findall(r'domain="([^"]*)"', text))  # never controlled
+
+
+def test_every_crashing_reload_is_invalid_and_the_good_one_applies(bad_input_run):
+    text = bad_input_run.metrics_text
+    invalid = float(re.search(r'viresad_config_reloads_total\{result="invalid"\} (\S+)', text)[1])
+    assert invalid == len(BAD_RELOADS)
+    assert re.search(r'viresad_config_reloads_total\{result="ok"\} 1', text)
+    assert not any("Traceback" in line for line in bad_input_run.log)

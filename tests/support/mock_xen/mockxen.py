@@ -27,7 +27,8 @@ State schema (every key but `domains` is optional)::
         "xentop": {"die_after_frames": 3, "exit_code": 1, "stall_after_frames": 2,
                    "stall_s": 3600, "partial_frame_at": 2, "partial_then": "die",
                    "bad_row": true, "garbage_row": true, "duplicate_rows": true,
-                   "unknown_domain": "ghost"}
+                   "unknown_domain": "ghost",
+                   "cpu_pct_text": {"name": "web", "text": "1111.0"}}  # that CPU(%) cell
       }
     }
 
@@ -528,7 +529,13 @@ def xentop_header(name_width: int) -> bytes:
 
 
 def xentop_row(
-    dom: dict, name_width: int, full: bool, cpu_s: int, cpu_pct: float, total_mib: float
+    dom: dict,
+    name_width: int,
+    full: bool,
+    cpu_s: int,
+    cpu_pct: float,
+    total_mib: float,
+    pct_text: bytes | None = None,
 ) -> bytes:
     name = cbytes(dom.get("name") or "")
     name_cell = name.rjust(name_width) if full else name[:10].rjust(10)
@@ -541,11 +548,11 @@ def xentop_row(
         max_cells = b"%10d %9.1f" % (int(maxmem) * 1024, int(maxmem) / total_mib * 100)
     return (
         name_cell
-        + b" %s %10d %6.1f %10d %6.1f %s %5d %4d %8d %8d %4d %8d %8d %8d %10d %10d %4d\n"
+        + b" %s %10d %6s %10d %6.1f %s %5d %4d %8d %8d %4d %8d %8d %8d %10d %10d %4d\n"
         % (
             xentop_state_letters(dom).encode(),
             cpu_s,
-            cpu_pct,
+            b"%6.1f" % cpu_pct if pct_text is None else pct_text,
             mem_k,
             mem_k / (total_mib * 1024) * 100,
             max_cells,
@@ -653,7 +660,19 @@ def xentop_main(argv: list[str]) -> int:
         if full:
             for dom, _, _ in listed:
                 name_width = max(name_width, len(cbytes(dom.get("name") or "")))
-        rows = [xentop_row(d, name_width, full, s, p, total_mib) for d, s, p in listed]
+        odd = fault.get("cpu_pct_text") or {}  # {"name": N, "text": "1111....0"}: N's CPU(%)
+        rows = [
+            xentop_row(
+                d,
+                name_width,
+                full,
+                s,
+                p,
+                total_mib,
+                cbytes(odd["text"]) if odd and d.get("name") == odd.get("name") else None,
+            )
+            for d, s, p in listed
+        ]
         if fault.get("duplicate_rows"):
             rows += rows
         if fault.get("bad_row") and rows:
