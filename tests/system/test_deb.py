@@ -40,7 +40,7 @@ CHROOT_ENV = {
     "HOME": "/root",
     "DEBIAN_FRONTEND": "noninteractive",
 }
-TOOLS = ("debootstrap", "chroot", "dpkg-deb", "mount", "umount", "tar")
+TOOLS = ("debootstrap", "chroot", "dpkg-query", "mount", "umount", "tar")
 # Bump when the base image's recipe changes: part of the cache key.
 RECIPE = "minbase-1"
 DEPENDENCIES = ("python3-numpy", "python3-psutil", "python3-yaml", "python3-prometheus-client")
@@ -88,7 +88,7 @@ def cache_lock() -> Iterator[None]:
 
 def base_rootfs() -> Path:
     """The cached minbase tarball, debootstrapped on a miss (~30 s; skip if that fails)."""
-    version = run(["dpkg-query", "-W", "-f", "${Version}", "debootstrap"], 30).stdout
+    version = run([shutil.which("dpkg-query"), "-W", "-f", "${Version}", "debootstrap"], 30).stdout
     key = hashlib.sha256(f"{SUITE} {mirror()} {version} {RECIPE}".encode()).hexdigest()[:16]
     tar = CACHE / f"rootfs-{key}.tar"
     with cache_lock():
@@ -101,7 +101,9 @@ def base_rootfs() -> Path:
         )
         if done.returncode != 0:
             shutil.rmtree(work, ignore_errors=True)
-            pytest.skip(f"debootstrap {SUITE} from {mirror()} failed: {done.stdout[-400:]}")
+            pytest.skip(
+                f"debootstrap {SUITE} from {mirror()} failed: {(done.stdout + done.stderr)[-400:]}"
+            )
         packed = run([shutil.which("tar"), "-C", str(work), "-cf", f"{tar}.tmp", "."], 600)
         assert packed.returncode == 0, packed.stderr
         os.replace(f"{tar}.tmp", tar)
@@ -160,7 +162,7 @@ def chroot(tmp_path_factory) -> Iterator[Chroot]:
         shutil.copy(cached, root / "var" / "cache" / "apt" / "archives")
     shutil.copy(deb, root / "tmp" / deb.name)
     proc = root / "proc"
-    mounted = run(["mount", "-t", "proc", "proc", str(proc)], 30).returncode == 0
+    mounted = run([shutil.which("mount"), "-t", "proc", "proc", str(proc)], 30).returncode == 0
     ch = Chroot(root, deb, simulated="")
     try:
         sim = ch.run("apt-get", "install", "-s", f"/tmp/{deb.name}")
@@ -169,7 +171,7 @@ def chroot(tmp_path_factory) -> Iterator[Chroot]:
         assert done.returncode == 0, f"apt-get install failed:\n{done.stdout}\n{done.stderr}"
         yield ch
     finally:
-        if mounted and run(["umount", str(proc)], 30).returncode != 0:
+        if mounted and run([shutil.which("umount"), str(proc)], 30).returncode != 0:
             pytest.fail(f"could not unmount {proc}; left {root} in place")
         shutil.rmtree(root)
 
