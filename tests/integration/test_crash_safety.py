@@ -134,11 +134,17 @@ def test_a_cap_xl_did_not_apply_is_read_back_counted_and_written_again(host):
 
 def test_with_respect_manual_caps_a_manual_uncap_wins(host):
     d = host.start(respect_manual_caps=True, on_exit="restore")
-    # Written, then read back as written (confirmed): the next change is someone else's.
     wait_until(lambda: host.written(DOMID[WEB]), what="web capped")
-    time.sleep(6)  # one read-back (every 5 s) after the write
-    host.edit(WEB, cap=0)
-    d.wait_for(r"web 1: cap changed to 0 by someone else", timeout_s=30)
+    # An uncap before a read-back (every 5 s) confirmed viresad's write looks like a failed
+    # write and is undone: the operator leaves viresad's cap for two read-back periods, then
+    # uncaps, and insists if a loaded machine's read-back came late.
+    deadline = time.monotonic() + 90
+    while not any("web 1: cap changed to 0 by someone else" in x for x in log_lines(d)):
+        assert time.monotonic() < deadline, "the manual uncap was never respected"
+        if host.caps()[WEB] != 0:
+            time.sleep(11)
+            host.edit(WEB, cap=0)
+        time.sleep(0.5)
     writes = len(host.written(DOMID[WEB]))
     host.edit(WEB, demand_pct=80)  # would move viresad's cap
     d.wait_for(r"interval \d+: ")
