@@ -13,8 +13,10 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import signal
 import statistics
+import subprocess
 import sys
 import tempfile
 import time
@@ -61,8 +63,26 @@ def _entries(state_file: Path) -> int:
     return len(json.loads(state_file.read_text())["domains"]) if state_file.exists() else 0
 
 
-def run_once(scenario: str, domains: int) -> tuple[float, int, int]:
-    """One run: (SIGTERM-to-exit seconds, domains restored, domains left in the state)."""
+def _restore_cli(host: MockXenHost, cfg: str) -> float:
+    """`viresad restore` for what on_exit left: seconds it took (it must finish all)."""
+    path = host.write_config(cfg)
+    env = {**os.environ, **host.env}
+    t0 = time.monotonic()
+    out = subprocess.run(
+        [sys.executable, "-m", "viresad", "restore", "--config", str(path)],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        env=env,
+    )
+    if out.returncode != 0:
+        raise SystemExit(f"viresad restore failed:\n{out.stderr}")
+    return time.monotonic() - t0
+
+
+def run_once(scenario: str, domains: int) -> tuple[float, int, int, float | None]:
+    """One run: (SIGTERM-to-exit seconds, domains restored, domains left in the state,
+    seconds `viresad restore` took to finish them, for the plain 150-domain case)."""
     with tempfile.TemporaryDirectory(prefix="bench-stop-") as tmpdir:
         host, state_file = _host(Path(tmpdir))
         many = scenario.startswith("150")
@@ -90,7 +110,10 @@ def run_once(scenario: str, domains: int) -> tuple[float, int, int]:
         finally:
             d.stop()
         left = _entries(state_file)
-        return elapsed, before - left, left
+        cli_s = _restore_cli(host, cfg) if scenario == "150 domains" else None
+        if cli_s is not None and _entries(state_file):
+            raise SystemExit("viresad restore left entries in the state file")
+        return elapsed, before - left, left, cli_s
 
 
 SCENARIOS = (
@@ -108,7 +131,7 @@ def main() -> int:
     ap.add_argument("--domains", type=int, default=150)
     ap.add_argument("--only", help="run the scenarios whose name contains this")
     args = ap.parse_args()
-    print(f"{'scenario':28} {'p50 s':>7} {'max s':>7} {'restored':>9} {'left':>6}")
+    print(f"{'scenario':28} {'p50 s':>7} {'max s':>7} {'restored':>14} {'left':>20}  restore CLI")
     worst = 0.0
     for name in SCENARIOS:
         if args.only and args.only not in name:
@@ -118,11 +141,10 @@ def main() -> int:
         worst = max(worst, *lat)
         restored = "/".join(str(r[1]) for r in runs)
         left = "/".join(str(r[2]) for r in runs)
+        cli = "/".join(f"{r[3]:.1f} s" for r in runs if r[3] is not None)
         label = name.replace("150", str(args.domains))
-        print(
-            f"{label:28} {statistics.median(lat):7.2f} {max(lat):7.2f} {restored:>9} {left:>6}",
-            flush=True,
-        )
+        p50, top = statistics.median(lat), max(lat)
+        print(f"{label:28} {p50:7.2f} {top:7.2f} {restored:>14} {left:>20}  {cli}", flush=True)
     print(f"worst stop latency: {worst:.2f} s")
     return 0
 
