@@ -320,7 +320,10 @@ def _run_state_command(mode: str, config_path: str) -> int:
             file=sys.stderr,
         )
         return EXIT_FAILED
-    store.load()  # a corrupt or foreign file is set aside (logged) and gives no entries
+    problem = store.load()  # a corrupt or foreign file is set aside (logged)
+    if problem is not None:
+        print(f"viresad: error: {config.state_file}: {problem}: nothing done", file=sys.stderr)
+        return EXIT_FAILED
     entries = store.entries()
     if not entries:
         print(f"viresad {mode}: the state file lists no domain: nothing to do")

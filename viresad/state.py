@@ -196,19 +196,20 @@ class StateStore:
         store.load()
         return store
 
-    def load(self) -> None:
+    def load(self) -> str | None:
+        """Read the file; returns why it was not used (unreadable, set aside), else None."""
         if self.path is None:
-            return
+            return None
         for tmp in self.path.parent.glob(f".{self.path.name}.tmp-*"):  # a save killed midway
             tmp.unlink(missing_ok=True)
         try:
             with open(self.path, "rb") as fh:
                 data = fh.read(MAX_BYTES + 1)
         except FileNotFoundError:
-            return
+            return None
         except OSError as exc:
             log.error("state file %s: cannot read: %s (starting without it)", self.path, exc)
-            return
+            return f"cannot read: {exc}"
         try:
             if len(data) > MAX_BYTES:
                 raise StateError(f"larger than {MAX_BYTES} bytes")
@@ -224,7 +225,7 @@ class StateStore:
                 exc,
                 f"renamed to {aside}" if aside else "could not rename it",
             )
-            return
+            return f"not trusted ({exc})"
         same_boot = ident.boot_id == self.identity.boot_id
         if not same_boot and entries:
             log.info(
@@ -243,6 +244,7 @@ class StateStore:
                 self.path,
                 len(entries),
             )
+        return None
 
     def set_aside(self) -> Path | None:
         assert self.path is not None

@@ -238,3 +238,10 @@ def test_viresad_restore_refuses_while_the_daemon_runs(host):
     host.start(on_exit="leave")
     out = run_cli(host, "restore")
     assert out.returncode == 1 and "viresad is running" in out.stderr
+
+
+def test_viresad_restore_on_a_corrupt_state_file_fails_and_sets_it_aside(host):
+    host.state_file.write_text("{truncated")
+    out = run_cli(host, "restore")
+    assert out.returncode == 1 and "not trusted" in out.stderr and "nothing done" in out.stderr
+    assert list(host.state_file.parent.glob("state.json.corrupt-*"))

@@ -77,8 +77,9 @@ def test_save_replaces_the_file_whole_and_skips_identical_saves(tmp_path):
 def test_a_corrupt_file_is_set_aside_and_never_trusted(tmp_path, caplog, text):
     path = tmp_path / "state.json"
     path.write_text(text)
+    store = StateStore(path, HERE)
     with caplog.at_level(logging.ERROR, "viresad.state"):
-        store = StateStore.open(path, HERE)
+        assert store.load().startswith("not trusted")
     assert store.entries() == {}
     assert not path.exists()
     aside = [p for p in tmp_path.iterdir() if p.name.startswith("state.json.corrupt-")]
