@@ -164,29 +164,51 @@ Path_ = tuple[str, ...]
 # at once, before it can cost seconds or memory (a 50 MB file, a billion-laughs document).
 MAX_CONFIG_BYTES = 1 << 20
 MAX_DEPTH = 32  # nesting of mappings and lists (the deepest key today is 5 levels down)
-MAX_NODES = 100_000  # values after alias expansion (a 1 MB file without aliases has fewer)
+MAX_NODES = 50_000  # values after alias expansion (5,000 domains: entries are 20,000)
 
 
 class _Limit(yaml.MarkedYAMLError):
     """A document beyond MAX_DEPTH or MAX_NODES (reported like a YAML error, with a mark)."""
 
 
-class _Loader(yaml.SafeLoader):
-    """PyYAML's safe loader, refusing documents nested deeper than MAX_DEPTH."""
+class _DepthLimit:
+    """Refuses documents nested deeper than MAX_DEPTH, in PyYAML's (Python) composer."""
 
-    def __init__(self, stream: str) -> None:
-        super().__init__(stream)
-        self._depth = 0
+    _depth = 0
 
     def compose_node(self, parent: Any, index: Any) -> Any:
         self._depth += 1
         try:
             if self._depth > MAX_DEPTH:
-                mark = self.peek_event().start_mark
+                mark = self.peek_event().start_mark  # type: ignore[attr-defined]
                 raise _Limit(problem=f"nested deeper than {MAX_DEPTH} levels", problem_mark=mark)
-            return super().compose_node(parent, index)
+            return super().compose_node(parent, index)  # type: ignore[misc]
         finally:
             self._depth -= 1
+
+
+class _PyLoader(_DepthLimit, yaml.SafeLoader):
+    pass
+
+
+_Loader: type = _PyLoader
+if yaml.__with_libyaml__:  # libyaml's parser is 5x faster; its composer recurses in C, so
+    from yaml._yaml import CParser  # PyYAML's Python composer is kept, with the limit
+
+    class _CLoader(
+        _DepthLimit,
+        yaml.composer.Composer,
+        CParser,
+        yaml.constructor.SafeConstructor,
+        yaml.resolver.Resolver,
+    ):
+        def __init__(self, stream: str) -> None:
+            CParser.__init__(self, stream)
+            yaml.composer.Composer.__init__(self)
+            yaml.constructor.SafeConstructor.__init__(self)
+            yaml.resolver.Resolver.__init__(self)
+
+    _Loader = _CLoader
 
 
 def _compose(text: str, source: str) -> tuple[Any, dict[Path_, tuple[int, int]], list[str]]:
@@ -289,10 +311,11 @@ class Check:
         if not isinstance(value, dict):
             self.err(path, f"must be a mapping, got {_kind(value)}")
             return {}
+        known = frozenset(allowed)  # `in allowed` is quadratic for domains: of 10,000 names
         for key in value:
-            if key not in allowed:
+            if key not in known:
                 self.err((*path, key), f"unknown key (allowed: {', '.join(allowed)})")
-        return {k: v for k, v in value.items() if k in allowed}
+        return {k: v for k, v in value.items() if k in known}
 
     def typed(self, value: Any, path: Path_, kind: str) -> Any:
         """Return the value if it has the kind ('int', 'float', 'bool', 'str'), else None."""
@@ -337,11 +360,13 @@ class Check:
         if not isinstance(value, list):
             self.err(path, f"must be a list of domain names, got {_kind(value)}")
             return []
-        out = []
+        out: list[str] = []
+        seen: set[str] = set()  # not `in out`: quadratic for a long list
         for i, item in enumerate(value):
             if isinstance(item, str) and item:
-                if item in out:
+                if item in seen:
                     self.err((*path, str(i)), f"{item!r} is listed twice")
+                seen.add(item)
                 out.append(item)
             else:
                 self.err((*path, str(i)), f"must be a non-empty domain name, got {item!r}")

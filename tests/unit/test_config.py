@@ -166,7 +166,9 @@ def test_an_alias_bomb_is_refused(tmp_path):
 @pytest.mark.parametrize(
     ("text", "fragment"),
     [
-        ("a: " + "[" * 5000 + "]" * 5000 + "\n", f"nested deeper than {MAX_DEPTH} levels"),
+        ("a: " + "[" * 100 + "]" * 100 + "\n", f"nested deeper than {MAX_DEPTH} levels"),
+        ("a: " + "[" * 5000 + "]" * 5000 + "\n", "nest"),  # libyaml stops at 1000 levels itself
+        ("a:\n" + "".join(" " * i + f"k{i}:\n" for i in range(1, 60)), "nested deeper than"),
         ("a: &x [*x]\n", "after alias expansion"),  # a cycle
         ("? [a, b]\n: 1\n", "a key must be a plain value"),
         ("controller: {p0: 2020-13-45}\n", "cannot read the value '2020-13-45'"),
