@@ -35,6 +35,7 @@ WRITE_BUDGET = 0.5  # of an interval: the longest the writes of one control step
 # step at least this long after the previous one: every interval at the default 5 s, every
 # few intervals when they are shorter, so it costs at most 2 xl calls per 5 s.
 READBACK_EVERY_S = 5.0
+ABSENT_READS = 3  # read-backs in a row without a domain before its state entry goes
 EXIT_WORKERS = 4  # parallel cap writes at exit: xl calls wait on Xen, not on our CPU
 
 
@@ -147,6 +148,7 @@ class CapWriter:
         self._inflight: set[DomainRef] = set()
         self.readback_every_s = READBACK_EVERY_S
         self._read_back_at = -math.inf  # time.monotonic() of the last read-back
+        self._absent: dict[DomainRef, int] = {}  # state entries not listed, read-backs in a row
 
     @property
     def written(self) -> set[DomainRef]:
@@ -164,12 +166,28 @@ class CapWriter:
         self._prune(caps)
 
     def _prune(self, present: Mapping[DomainRef, int]) -> None:
-        gone = self.state.keep_only(present)
+        """Drop the entries of instances that are gone: at once when their name now has
+        another domid or their domid another name (rebooted, re-created); when simply not
+        listed, after ABSENT_READS read-backs in a row (a listing row skipped as malformed
+        must not lose an original)."""
+        names = {r.name for r in present}
+        domids = {r.domid for r in present}
+        gone = []
+        for ref in self.state.entries():
+            if ref in present:
+                self._absent.pop(ref, None)
+            elif ref.name in names or ref.domid in domids:
+                gone.append(ref)
+            else:
+                self._absent[ref] = self._absent.get(ref, 0) + 1
+                if self._absent[ref] >= ABSENT_READS:
+                    gone.append(ref)
         if gone:
-            names = ", ".join(f"{e.name} (domid {e.domid})" for e in gone[:10])
-            log.info(
-                "state: %d domain instance(s) gone, their entries dropped: %s", len(gone), names
-            )
+            for ref in gone:
+                self._absent.pop(ref, None)
+            self.state.drop(gone)
+            shown = ", ".join(f"{r.name} (domid {r.domid})" for r in gone[:10])
+            log.info("state: %d domain instance(s) gone, entries dropped: %s", len(gone), shown)
             self.state.save()
 
     def reread(self) -> None:

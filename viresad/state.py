@@ -26,7 +26,7 @@ import os
 import socket
 import threading
 import time
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
@@ -303,14 +303,6 @@ class StateStore:
         with self._lock:
             for ref in refs:
                 self._entries.pop(ref, None)
-
-    def keep_only(self, present: Mapping[DomainRef, int]) -> list[Entry]:
-        """Drop the entries of instances not in `present` (they are gone); returns them."""
-        with self._lock:
-            gone = [e for r, e in self._entries.items() if r not in present]
-            for e in gone:
-                del self._entries[e.ref]
-        return gone
 
     def mark_unwritten(self, ref: DomainRef, original_pct: int) -> None:
         """An operator's cap that wins: it becomes the original, viresad's write is gone."""

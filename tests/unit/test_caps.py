@@ -271,3 +271,17 @@ def test_no_control_write_starts_once_on_exit_began():
     w.on_exit(build({"on_exit": "leave"}, "t"), {r["web"]})
     assert not w.apply(Config(), [DomainInfo(r["web"], 1)], [40.0], [P])
     assert be.calls == []
+
+
+def test_an_entry_not_listed_goes_only_after_three_read_backs(tmp_path):
+    be = ScriptedBackend(ManualClock())
+    web = be.add("web", 3, 0.0, cap=70)
+    w = writer_on(be, store_at(tmp_path / "state.json"))
+    w.apply(Config(), [DomainInfo(web, 1)], [40.0], [P])
+    listed = be.read_caps
+    be.read_caps = lambda: {r: c for r, c in listed().items() if r != web}  # a row skipped
+    w.verify(Config())
+    w.verify(Config())
+    assert set(w.state.entries()) == {web}  # not listed twice: kept
+    w.verify(Config())
+    assert w.state.entries() == {}
