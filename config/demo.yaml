@@ -28,3 +28,4 @@ domains:
   batch: {a_max: 200, filter: adaptive}   # viresad's own controller, next to the paper's
 metrics:
   listen: "127.0.0.1:9717"
+state_file: ""    # a simulated host has no operator's caps to keep across restarts

@@ -63,6 +63,8 @@ def config_text(timeout_s: float = 5.0, **settings: object) -> str:
         "exclude": [EXCLUDED],
         "min_cap_change": 3,
         "metrics": {"listen": "127.0.0.1:0"},
+        # Tests that keep state pass their own file; the others must not share the default.
+        "state_file": "",
     }
     doc.update(settings)
     return yaml.safe_dump(doc, sort_keys=False, allow_unicode=True)
