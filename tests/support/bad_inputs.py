@@ -87,8 +87,10 @@ INVALID = [
     ("metrics:\n  listen: 'localhost:99999999999'\n", ["metrics.listen", "HOST:PORT"]),
     ("metrics:\n  listen: 'localhost:\u00b2'\n", ["metrics.listen", "HOST:PORT"]),
     ("metrics:\n  listen: 9717\n", ["metrics.listen", "must be a string"]),
-    ("fake:\n  speedup: 0\n", ["fake.speedup", "> 0"]),
-    ("fake:\n  domains:\n    web: {vcpus: 0}\n", ["fake.domains.web.vcpus", ">= 1"]),
+    ("fake:\n  speedup: 0\n", ["fake.speedup", "in (0, 1000]"]),
+    ("fake:\n  speedup: 1.0e+300\n", ["fake.speedup", "in (0, 1000]"]),
+    ("fake:\n  seed: -1\n", ["fake.seed", "got -1"]),
+    ("fake:\n  domains:\n    web: {vcpus: 0}\n", ["fake.domains.web.vcpus", "in [1, 4096]"]),
     (
         "fake:\n  domains:\n    web: {demand: {model: wave}}\n",
         ["fake.domains.web.demand.model", "must be one of"],

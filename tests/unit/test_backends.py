@@ -106,15 +106,15 @@ def test_make_backend_uses_the_registered_factory() -> None:
     [
         (FakeDomainConfig("Domain-0"), (), "reserved"),
         (FakeDomainConfig(""), (), "must not be empty"),
-        (FakeDomainConfig("a", vcpus=0), ("vcpus",), ">= 1"),
+        (FakeDomainConfig("a", vcpus=0), ("vcpus",), "in [1, 4096]"),
         (FakeDomainConfig("a", cap_pct=150), ("cap_pct",), "100 x vcpus"),
-        (FakeDomainConfig("a", noise_pct=-1.0), ("noise_pct",), ">= 0"),
+        (FakeDomainConfig("a", noise_pct=-1.0), ("noise_pct",), "in [0, "),
         (FakeDomainConfig("a", demand=DemandConfig(model="wave")), ("demand", "model"), "one of"),
         (FakeDomainConfig("a", demand=DemandConfig(model="trace")), ("demand", "path"), "path"),
         (
             FakeDomainConfig("a", demand=DemandConfig(model="sine", period_s=0.0)),
             ("demand", "period_s"),
-            "> 0",
+            "in (0, ",
         ),
     ],
 )

@@ -79,6 +79,7 @@ from viresad.backends.base import BackendError, DomainInfo, DomainRef, Frame, Po
 from viresad.clock import Clock, RealClock, ScaledClock
 from viresad.config import Check, Config, Path_, declared_problems, field_names
 from viresad.declare import setting
+from viresad.params import MAX_ALLOCATION_PCT
 from viresad.trace import Trace, read_trace
 from viresad.workloads import WL1, WORKLOADS
 
@@ -138,6 +139,9 @@ DEMAND_KEYS = {
     **{name: ("clients", "step_clients", "pct_per_client") for name in WORKLOADS},
 }
 _PCT = "% of one pCPU"
+_YEAR_S = 365 * 86400.0  # longest step time or sine period
+_MAX_CLIENTS = 10_000_000
+_MAX_VCPUS = 4096  # as params.MAX_ALLOCATION_PCT
 
 
 @dataclass(frozen=True)
@@ -150,26 +154,62 @@ class DemandConfig:
         "constant: the level; step: the level before at_s; sine: the mean.",
         unit=_PCT,
         minimum=0,
+        maximum=MAX_ALLOCATION_PCT,
         restart=True,
     )
     step_pct: float = setting(
-        60.0, "step: the level from at_s on.", unit=_PCT, minimum=0, restart=True
+        60.0,
+        "step: the level from at_s on.",
+        unit=_PCT,
+        minimum=0,
+        maximum=MAX_ALLOCATION_PCT,
+        restart=True,
     )
-    at_s: float = setting(60.0, "step: when the level changes.", unit="s", minimum=0, restart=True)
-    amplitude_pct: float = setting(20.0, "sine: the amplitude.", unit=_PCT, minimum=0, restart=True)
+    at_s: float = setting(
+        60.0, "step: when the level changes.", unit="s", minimum=0, maximum=_YEAR_S, restart=True
+    )
+    amplitude_pct: float = setting(
+        20.0,
+        "sine: the amplitude.",
+        unit=_PCT,
+        minimum=0,
+        maximum=MAX_ALLOCATION_PCT,
+        restart=True,
+    )
     period_s: float = setting(
-        120.0, "sine: the period.", unit="s", minimum=0, min_open=True, restart=True
+        120.0,
+        "sine: the period.",
+        unit="s",
+        minimum=0,
+        min_open=True,
+        maximum=_YEAR_S,
+        restart=True,
     )
     path: str = setting("", "trace: absolute path of a replay-format CSV trace.", restart=True)
     trace_domain: str = setting(
         "", 'trace: which domain of the file ("" = the first).', restart=True
     )
-    clients: int = setting(WL1.base_clients, "wl1/wl2: the base client count.", restart=True)
+    clients: int = setting(
+        WL1.base_clients,
+        "wl1/wl2: the base client count.",
+        minimum=0,
+        maximum=_MAX_CLIENTS,
+        restart=True,
+    )
     step_clients: int = setting(
-        WL1.step_clients, "wl1/wl2: clients added during the steps.", restart=True
+        WL1.step_clients,
+        "wl1/wl2: clients added during the steps.",
+        minimum=0,
+        maximum=_MAX_CLIENTS,
+        restart=True,
     )
     pct_per_client: float = setting(
-        0.05, "wl1/wl2: CPU demand of one client.", unit=_PCT, minimum=0, restart=True
+        0.05,
+        "wl1/wl2: CPU demand of one client.",
+        unit=_PCT,
+        minimum=0,
+        maximum=100,
+        restart=True,
     )
 
 
@@ -179,7 +219,9 @@ class FakeDomainConfig:
     of the section, each of its keys needs a restart."""
 
     name: str = setting(help="The domain's name (its key under fake.domains).", restart=True)
-    vcpus: int = setting(1, "vCPUs: the cap limit is 100 x vcpus.", minimum=1, restart=True)
+    vcpus: int = setting(
+        1, "vCPUs: the cap limit is 100 x vcpus.", minimum=1, maximum=_MAX_VCPUS, restart=True
+    )
     # A frozen dataclass: the factory makes an immutable default (ruff cannot tell).
     demand: DemandConfig = setting(help="Its CPU demand.", factory=DemandConfig, restart=True)
     noise_pct: float = setting(
@@ -187,6 +229,7 @@ class FakeDomainConfig:
         "Std-dev of the Gaussian noise added to each sample's demand.",
         unit=_PCT,
         minimum=0,
+        maximum=MAX_ALLOCATION_PCT,
         restart=True,
     )
     cap_pct: int = setting(
@@ -202,6 +245,7 @@ class FakeDomainConfig:
         unit="s",
         minimum=0,
         min_open=True,
+        maximum=3600,
         restart=True,
     )
 
@@ -210,10 +254,19 @@ class FakeDomainConfig:
 class FakeConfig:
     """`backend: fake`, the simulated host; every key needs a restart."""
 
+    # Each virtual sample period is simulated: a speedup beyond this would spend the real
+    # second on simulation instead of control.
     speedup: float = setting(
-        1.0, "Virtual seconds per real second.", minimum=0, min_open=True, restart=True
+        1.0,
+        "Virtual seconds per real second.",
+        minimum=0,
+        min_open=True,
+        maximum=1000,
+        restart=True,
     )
-    seed: int = setting(1, "Seed of the simulation's random numbers.", restart=True)
+    seed: int = setting(
+        1, "Seed of the simulation's random numbers.", minimum=0, maximum=2**63 - 1, restart=True
+    )
     rt_model: str = setting(
         "queue",
         "Response-time model: queue (processor sharing) or plant (the authors' simulation).",

@@ -354,19 +354,22 @@ class XenBackend:
                     f"cpupool {dom.cpupool!r} runs the {sched!r} scheduler, which has no cap",
                 )
             command = _SCHED_COMMANDS.get(sched or "credit2", "sched-credit2")
-            argv = [self._xl, command, "-d", str(dom.domid), "-c", str(cap_pct)]
-            try:
-                self._run(operation, argv)
-            except BackendError as exc:
-                if exc.kind != "exit_status" or not wrong_scheduler_error(exc.stderr):
-                    raise
+            domid = str(dom.domid)
+        # xl runs outside the lock: on_exit writes in parallel, and a hanging write stalls
+        # neither the other writes nor the polls (the identity was checked just above).
+        try:
+            self._run(operation, [self._xl, command, "-d", domid, "-c", str(cap_pct)])
+        except BackendError as exc:
+            if exc.kind != "exit_status" or not wrong_scheduler_error(exc.stderr):
+                raise
+            with self._lock:
                 self._counters["wrong_scheduler"] += 1
                 try:
                     self._refresh_pools()
                 except BackendError as pool_exc:
                     self._record(pool_exc)
-                other = "sched-credit" if command == "sched-credit2" else "sched-credit2"
-                self._run(operation, [self._xl, other, "-d", str(dom.domid), "-c", str(cap_pct)])
+            other = "sched-credit" if command == "sched-credit2" else "sched-credit2"
+            self._run(operation, [self._xl, other, "-d", domid, "-c", str(cap_pct)])
 
     def close(self) -> None:
         with self._lock:
@@ -404,7 +407,8 @@ class XenBackend:
 
     def _run(self, operation: str, argv: Sequence[str]) -> subprocess.CompletedProcess[str]:
         command = tuple(argv)
-        self._counters["xl_calls"] += 1
+        with self._lock:
+            self._counters["xl_calls"] += 1
         try:
             out = subprocess.run(
                 list(argv),
