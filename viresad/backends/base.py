@@ -63,8 +63,9 @@ class Poll:
 class BackendError(Exception):
     """A hypervisor tool failed. `operation` and `kind` label the error metric.
 
-    kind: spawn, timeout, exit_status, parse, identity (the domain is not certainly the one
-    meant), not_found, unsupported (a scheduler without caps), read, write, permission.
+    kind: spawn, timeout, exit_status, parse, bad_row (one row of a listing skipped, the
+    others used), identity (the domain is not certainly the one meant), not_found,
+    unsupported (a scheduler without caps), read, write, permission.
     """
 
     operation: str  # e.g. "list", "sample", "poll", "set_cap", "read_caps"
