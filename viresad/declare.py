@@ -12,9 +12,11 @@ same wording everywhere ("must be in (0, 1], got 1.5").
 
 from __future__ import annotations
 
+import functools
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import MISSING, Field, field
+from types import MappingProxyType
 from typing import Any
 
 SCALARS: dict[str, type] = {"bool": bool, "int": int, "float": float, "str": str}
@@ -49,21 +51,27 @@ def setting(
     return field(default=default, metadata=meta)
 
 
-def declaration(f: Field) -> dict[str, Any]:
+# A Field's declaration never changes: both look-ups are cached, since validating a file
+# of thousands of domains asks them for every parameter of every domain.
+@functools.cache
+def declaration(f: Field) -> Mapping[str, Any]:
     """The metadata of a field declared with `setting` (empty values for a plain field)."""
-    return {
-        "help": "",
-        "unit": "",
-        "choices": (),
-        "minimum": None,
-        "maximum": None,
-        "min_open": False,
-        "max_open": False,
-        "restart": False,
-        **f.metadata,
-    }
+    return MappingProxyType(
+        {
+            "help": "",
+            "unit": "",
+            "choices": (),
+            "minimum": None,
+            "maximum": None,
+            "min_open": False,
+            "max_open": False,
+            "restart": False,
+            **f.metadata,
+        }
+    )
 
 
+@functools.cache
 def scalar(f: Field) -> tuple[type | None, bool]:
     """(bool, int, float or str, or None for any other annotation; whether None is allowed)."""
     text = f.type if isinstance(f.type, str) else getattr(f.type, "__name__", str(f.type))
