@@ -225,6 +225,8 @@ class CapWriter:
         except BackendError as err:
             self.errors.backend_error(err)
             return
+        if self._closing:  # read before on_exit's writes: it must not touch the state now
+            return
         self._prune(actual)
         entries = self.state.entries()
         mismatched = []
@@ -306,25 +308,33 @@ class CapWriter:
         in_bounds = in_bounds and current <= 100 * info.max_vcpus
         return not in_bounds or abs(cap - current) >= config.min_cap_change
 
-    def _remember_originals(self, refs: Sequence[DomainRef]) -> None:
+    def _remember_originals(self, refs: Sequence[DomainRef]) -> bool:
         """Before the first write of each domain, save the cap found (write-ahead: a crash
         during the write still leaves the original on disk). An entry from an earlier
-        instance keeps its original: those are the operator's caps, not viresad's."""
-        entries = self.state.entries()
-        new = []
-        for ref in refs:
-            entry = entries.get(ref)
-            if entry is None:
-                new.append(Entry(ref.name, ref.domid, self.in_force.get(ref), True))
-            elif not entry.written:  # left to someone else before: their cap now is the original
-                original = self.in_force.get(ref, entry.original_pct)
-                new.append(Entry(ref.name, ref.domid, original, True))
-        if new:
+        instance keeps its original: those are the operator's caps, not viresad's.
+
+        The entries are made under the lock on_exit takes, and none once it began: they are
+        either visible to on_exit or never made (a stop racing this step must not record
+        viresad's own cap, read before on_exit restored the original). False when closing.
+        """
+        with self._lock:
+            if self._closing:
+                return False
+            entries = self.state.entries()
+            new = []
+            for ref in refs:
+                entry = entries.get(ref)
+                if entry is None:
+                    new.append(Entry(ref.name, ref.domid, self.in_force.get(ref), True))
+                elif not entry.written:  # left to someone else before: theirs is the original
+                    original = self.in_force.get(ref, entry.original_pct)
+                    new.append(Entry(ref.name, ref.domid, original, True))
             self.state.put(new)
-            if not self.state.save():
-                self.errors.rate_limited(
-                    "state", "write", "state file not saved: a crash now loses original caps"
-                )
+        if new and not self.state.save():
+            self.errors.rate_limited(
+                "state", "write", "state file not saved: a crash now loses original caps"
+            )
+        return True
 
     def _write(self, config: Config, pending: list[tuple[float, DomainInfo, int]]) -> bool:
         """Write caps, largest rise first, within a time budget of half an interval.
@@ -335,8 +345,8 @@ class CapWriter:
         """
         pending.sort(key=lambda item: -item[0])
         budget_end = time.monotonic() + WRITE_BUDGET * config.interval
-        if not config.dry_run:
-            self._remember_originals([info.ref for _, info, _ in pending])
+        if not config.dry_run and not self._remember_originals([i.ref for _, i, _ in pending]):
+            return False  # on_exit began: no control write, no new entry
         ok = True
         for done, (_, info, cap) in enumerate(pending):
             with self._lock:

@@ -285,3 +285,42 @@ def test_an_entry_not_listed_goes_only_after_three_read_backs(tmp_path):
     assert set(w.state.entries()) == {web}  # not listed twice: kept
     w.verify(Config())
     assert w.state.entries() == {}
+
+
+def test_a_stop_racing_the_control_step_keeps_the_operators_original(tmp_path):
+    """The read-back is slow, SIGTERM's on_exit restores meanwhile: the control step that
+    then resumes must neither write nor record viresad's own cap (read before the restore)
+    as the original."""
+    path = tmp_path / "state.json"
+    cfg = build({"on_exit": "restore"}, "t")
+    be = ScriptedBackend(ManualClock())
+    web = be.add("web", 5, 0.0, cap=70)
+    w = writer_on(be, store_at(path))
+    info = [DomainInfo(web, 2)]
+    w.verify(cfg)
+    w.apply(cfg, info, [50.0], [P])
+    assert be.caps[web] == 50
+    gate, reading = threading.Event(), threading.Event()
+    listed = be.read_caps
+
+    def slow_listing():
+        caps = listed()  # read before on_exit: viresad's own 50
+        reading.set()
+        gate.wait(10)
+        return caps
+
+    be.read_caps = slow_listing
+
+    def step():
+        w.verify(cfg)
+        w.apply(cfg, info, [60.0], [P])
+
+    control = threading.Thread(target=step)
+    control.start()
+    assert reading.wait(10)
+    result = w.on_exit(cfg, {web}, time.monotonic() + 5)
+    assert result is not None and result.done == (web,) and be.caps[web] == 70
+    gate.set()
+    control.join(10)
+    assert be.caps[web] == 70  # no control write after on_exit
+    assert store_at(path).entries() == {}  # and no entry recording 50 as the original
