@@ -40,7 +40,7 @@ VIR_ERR_OPERATION_TIMEOUT = 68
 VIR_ERR_ARGUMENT_UNSUPPORTED = 74
 VIR_ERR_OPERATION_UNSUPPORTED = 84
 VIR_ERR_ACCESS_DENIED = 88
-QUOTA_MAX = 17_592_186_044_415
+QUOTA_MAX = 17_592_186_044_415  # VIR_CGROUP_CPU_QUOTA_MAX: libvirt's value of cgroup v2's "max"
 
 
 class libvirtError(Exception):
@@ -80,10 +80,10 @@ class FakeDomain:
         """CPU use now: the demand within the quotas in force."""
         limit = self.demand_pct
         gq, gp = self.sched.get("global_quota", -1), self.sched.get("global_period", 0)
-        if 0 < gq <= QUOTA_MAX and gp > 0:
+        if 0 < gq < QUOTA_MAX and gp > 0:
             limit = min(limit, 100.0 * gq / gp)
         vq, vp = self.sched.get("vcpu_quota", -1), self.sched.get("vcpu_period", 0)
-        if 0 < vq <= QUOTA_MAX and vp > 0:
+        if 0 < vq < QUOTA_MAX and vp > 0:
             limit = min(limit, 100.0 * self.vcpus * vq / vp)
         return min(limit, 100.0 * self.vcpus)
 

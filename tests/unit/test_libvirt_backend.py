@@ -154,13 +154,15 @@ def test_read_caps_reads_what_an_operator_set_and_unlimited_forms():
     env = Env()
     web = env.host.run("web", 50)
     web.sched.update(global_period=200_000, global_quota=180_000)  # set by hand: 90 %
-    env.host.run("db", 50).sched["global_quota"] = 18_446_744_073_709_551  # v2 "max"
+    # cgroup v2's "max", as libvirt reports it: exactly its largest quota
+    env.host.run("db", 50).sched["global_quota"] = fake_libvirt.QUOTA_MAX
+    env.host.run("big", 50).sched["global_quota"] = 18_446_744_073_709_551  # older: 2**64 // 1000
     env.host.run("lo", 50).sched["global_quota"] = 1  # below libvirt's range: still capped
     b = env.backend()
     b.start()
     poll = b.poll()
     caps = {r.name: c for r, c in b.read_caps().items()}
-    assert caps == {"web": 90, "db": 0, "lo": 1}
+    assert caps == {"web": 90, "db": 0, "big": 0, "lo": 1}
     assert {r.name for r in b.read_caps()} == {d.ref.name for d in poll.domains}
 
 

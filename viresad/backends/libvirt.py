@@ -37,8 +37,9 @@ Caps: `setSchedulerParametersFlags(..., VIR_DOMAIN_AFFECT_LIVE)`, in the mode `c
 
 viresad writes only the knob of its mode; what an operator set on the others (say a
 `vcpu_quota` in global mode) stays in force under viresad's cap. `read_caps` reports that
-knob: 0 when its quota is negative (libvirt's "no limit", -1) or above libvirt's maximum
-(17592186044415: libvirt reports cgroup v2's "max" as a huge number); `remove_cap` writes
+knob: 0 when its quota is negative (libvirt's "no limit", -1) or at least libvirt's maximum
+(17592186044415, VIR_CGROUP_CPU_QUOTA_MAX: what libvirt reports for cgroup v2's "max"; older
+versions report 2**64 // 1000); `remove_cap` writes
 quota -1 (libvirt's docs: a negative quota is "infinite bandwidth"; 0 means "no value" and
 changes nothing). `read_caps` at start is what `on_exit: restore` puts back. A cap is only
 written to the instance the last poll saw: the domain is looked up by UUID and its ID
@@ -99,7 +100,7 @@ __all__ = [
 
 CAP_MODES = ("global", "vcpu")
 MIN_QUOTA_US = 1000  # the kernel refuses a CFS quota below 1 ms
-MAX_QUOTA_US = 17_592_186_044_415  # libvirt's largest quota; above it reads as no limit
+MAX_QUOTA_US = 17_592_186_044_415  # libvirt's largest quota: cgroup v2's "max" reads as it
 MAX_ABANDONED = 4  # timed-out calls still blocked before calls fail at once
 _MAX_ERRORS = 1000  # undrained errors kept (oldest dropped)
 _KEEPALIVE_COUNT = 3  # unanswered keepalive messages before libvirt closes the connection
@@ -179,7 +180,7 @@ def instance_id(uuid: str, libvirt_id: int) -> int:
 
 def _quota_pct(quota_us: int, period_us: int, vcpus: int) -> int:
     """A quota (per vCPU when vcpus > 1) in percent of one CPU; 0 for no limit."""
-    if quota_us < 0 or quota_us > MAX_QUOTA_US or period_us <= 0:
+    if quota_us < 0 or quota_us >= MAX_QUOTA_US or period_us <= 0:
         return 0
     return max(1, (200 * vcpus * quota_us + period_us) // (2 * period_us))
 
