@@ -217,7 +217,10 @@ class CapWriter:
         did not move) is always written again.
         """
         now = time.monotonic()
-        if config.dry_run or now - self._read_back_at < self.readback_every_s:
+        # Control steps sit on the interval's grid with some jitter: half an interval of
+        # tolerance, or a 5 s period at a 5 s interval would skip every other read-back.
+        due_s = self.readback_every_s - 0.5 * config.interval
+        if config.dry_run or now - self._read_back_at < due_s:
             return
         self._read_back_at = now
         try:
@@ -308,6 +311,37 @@ class CapWriter:
         in_bounds = in_bounds and current <= 100 * info.max_vcpus
         return not in_bounds or abs(cap - current) >= config.min_cap_change
 
+    def _known_first(
+        self, pending: list[tuple[float, DomainInfo, int]]
+    ) -> list[tuple[float, DomainInfo, int]]:
+        """Only domains whose original cap is known (in the state, or the cap in force read)
+        are written: a domain that appeared since the last read-back has its cap read now;
+        one still unknown (the read failed, or did not list it) is deferred, never written
+        with an unknown original (restore would uncap a domain that had a cap)."""
+        entries = self.state.entries()
+        unknown = {i.ref for _, i, _ in pending if i.ref not in self.in_force}
+        unknown -= entries.keys()
+        if not unknown:
+            return pending
+        try:
+            caps = self.backend.read_caps()
+        except BackendError as err:
+            self.errors.backend_error(err)
+            caps = {}
+        for ref in unknown & caps.keys():
+            self.in_force[ref] = caps[ref]
+        still = unknown - caps.keys()
+        if still:
+            self.metrics.cap_writes.labels("deferred").inc(len(still))
+            shown = ", ".join(sorted(r.name for r in still)[:10])
+            self.errors.rate_limited(
+                "set_cap",
+                "unknown",
+                f"{len(still)} cap write(s) deferred: the cap in force is not known yet "
+                f"(restore could not give it back): {shown}",
+            )
+        return [item for item in pending if item[1].ref not in still]
+
     def _remember_originals(self, refs: Sequence[DomainRef]) -> bool:
         """Before the first write of each domain, save the cap found (write-ahead: a crash
         during the write still leaves the original on disk). An entry from an earlier
@@ -345,9 +379,12 @@ class CapWriter:
         """
         pending.sort(key=lambda item: -item[0])
         budget_end = time.monotonic() + WRITE_BUDGET * config.interval
+        ok = True
+        if not config.dry_run:
+            known = self._known_first(pending)
+            ok, pending = len(known) == len(pending), known
         if not config.dry_run and not self._remember_originals([i.ref for _, i, _ in pending]):
             return False  # on_exit began: no control write, no new entry
-        ok = True
         for done, (_, info, cap) in enumerate(pending):
             with self._lock:
                 closing = self._closing

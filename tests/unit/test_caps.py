@@ -324,3 +324,42 @@ def test_a_stop_racing_the_control_step_keeps_the_operators_original(tmp_path):
     control.join(10)
     assert be.caps[web] == 70  # no control write after on_exit
     assert store_at(path).entries() == {}  # and no entry recording 50 as the original
+
+
+def test_a_domain_created_since_the_last_read_back_has_its_cap_read_before_the_first_write():
+    w, be, r = writer(web=70)
+    new = be.add("new", 9, 0.0, cap=40)  # `xl create` with cap=40 in its config, mid-interval
+    infos = [DomainInfo(r["web"], 2), DomainInfo(new, 2)]
+    w.apply(Config(), infos, [50.0, 30.0], [P, P])
+    assert w.state.get(new) == Entry("new", 9, 40, True)
+    w.on_exit(build({"on_exit": "restore"}, "t"), {r["web"], new})
+    assert be.caps == {r["web"]: 70, new: 40}
+
+
+def test_a_domain_whose_cap_cannot_be_read_is_not_written():
+    w, be, r = writer(web=70)
+    new = be.add("new", 9, 0.0, cap=40)
+
+    def failing():
+        raise BackendError("read_caps", "timeout", "xl sched-credit2 timed out")
+
+    be.read_caps = failing
+    ok = w.apply(Config(), [DomainInfo(r["web"], 2), DomainInfo(new, 2)], [50.0, 30.0], [P, P])
+    assert not ok and be.calls == [("set", r["web"], 50)]  # web's original is known
+    assert w.state.get(new) is None and writes(w, "deferred") == 1
+
+
+def test_the_read_back_period_tolerates_the_jitter_of_the_interval_grid(monkeypatch):
+    import viresad.caps as caps
+
+    now = [1000.05]
+    monkeypatch.setattr(caps, "time", type("T", (), {"monotonic": staticmethod(lambda: now[0])}))
+    w, _be, _r = writer(web=70)
+    w.verify(Config())  # interval 5 s, read-back every 5 s
+    read = w._read_back_at
+    now[0] = 1005.01  # the next step, 4.96 s later (its poll was quicker)
+    w.verify(Config())
+    assert w._read_back_at == 1005.01 != read
+    now[0] = 1007.0  # within the same interval: not read again
+    w.verify(Config())
+    assert w._read_back_at == 1005.01
