@@ -149,7 +149,9 @@ def render(identity: Identity, entries: Iterable[Entry]) -> str:
         "saved_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         "domains": [asdict(e) for e in sorted(entries, key=lambda e: (e.name, e.domid))],
     }
-    return json.dumps(doc, indent=1, ensure_ascii=False) + "\n"
+    # ASCII: a name read with surrogateescape (a non-UTF-8 byte) has no UTF-8 encoding, but
+    # a \udcXX escape, which json.loads gives back as the same name.
+    return json.dumps(doc, indent=1, ensure_ascii=True) + "\n"
 
 
 def write_atomic(path: Path, text: str) -> None:
@@ -279,7 +281,7 @@ class StateStore:
                 return True
             try:
                 write_atomic(self.path, render(self.identity, self._entries.values()))
-            except OSError as exc:
+            except (OSError, ValueError) as exc:  # ValueError: what cannot be rendered
                 log.error("state file %s: cannot write: %s", self.path, exc)
                 return False
             self._on_disk = dict(self._entries)

@@ -363,3 +363,12 @@ def test_the_read_back_period_tolerates_the_jitter_of_the_interval_grid(monkeypa
     now[0] = 1007.0  # within the same interval: not read again
     w.verify(Config())
     assert w._read_back_at == 1005.01
+
+
+def test_a_domain_name_with_a_non_utf8_byte_stops_no_cap_write(tmp_path):
+    be = ScriptedBackend(ManualClock())
+    web, odd = be.add("web", 5, 0.0, cap=70), be.add("caf\udce9", 7, 0.0, cap=40)
+    w = writer_on(be, store_at(tmp_path / "state.json"))
+    assert w.apply(Config(), [DomainInfo(web, 2), DomainInfo(odd, 2)], [50.0, 30.0], [P, P])
+    assert be.caps == {web: 50, odd: 30}
+    assert store_at(tmp_path / "state.json").get(odd) == Entry("caf\udce9", 7, 40, True)

@@ -158,6 +158,27 @@ def test_a_save_that_fails_is_reported_not_raised(tmp_path, caplog):
     assert "cannot write" in caplog.text and store.entries() == {WEB.ref: WEB}
 
 
+def test_a_name_with_a_non_utf8_byte_is_saved_and_read_back(tmp_path):
+    odd = Entry("caf\udce9", 7, 40, True)  # xl list's bytes decoded with surrogateescape
+    path = tmp_path / "state.json"
+    saved(path, WEB, odd)
+    assert StateStore.open(path, HERE).entries() == {WEB.ref: WEB, odd.ref: odd}
+
+
+def test_a_save_that_cannot_be_rendered_is_reported_not_raised(tmp_path, caplog, monkeypatch):
+    import viresad.state as state
+
+    def unrenderable(*_args):
+        raise ValueError("cannot render")
+
+    monkeypatch.setattr(state, "render", unrenderable)
+    store = StateStore(tmp_path / "state.json", HERE)
+    store.put([WEB])
+    with caplog.at_level(logging.ERROR, "viresad.state"):
+        assert not store.save()
+    assert "cannot write" in caplog.text
+
+
 def test_entry_identity_is_name_and_domid():
     assert WEB.ref == DomainRef("web 1", 3)
 
