@@ -141,6 +141,9 @@ class CapWriter:
         self.state = state if state is not None else in_memory(backend.name)
         self.in_force: dict[DomainRef, int] = {}  # read (at start, every interval) or written
         self.confirmed: set[DomainRef] = set()  # our write was read back as in force
+        # The caps in force before viresad's writes since the last read-back: a read-back
+        # finding one of them means a write did not apply; any other cap is someone else's.
+        self._before_writes: dict[DomainRef, set[int]] = {}
         self.hands_off: set[str] = set()  # respect_manual_caps: someone else's cap wins
         self.stop = threading.Event()  # set by the loop's caller; ends a long write phase
         self._lock = threading.Lock()  # _closing and _inflight, between the loop and on_exit
@@ -194,6 +197,7 @@ class CapWriter:
         """Forget the caps in force and read them again (a dry run's were never written)."""
         self.in_force = {}
         self.confirmed.clear()
+        self._before_writes.clear()
         try:
             self.in_force.update(self.backend.read_caps())
         except BackendError as err:  # unknown caps are written at the next interval
@@ -204,6 +208,7 @@ class CapWriter:
         until a read-back shows the instance gone: an excluded domain's cap is still ours."""
         self.in_force.pop(ref, None)
         self.confirmed.discard(ref)
+        self._before_writes.pop(ref, None)
 
     def verify(self, config: Config) -> None:
         """Read the caps in force back (every READBACK_EVERY_S at most) and compare them
@@ -211,10 +216,12 @@ class CapWriter:
 
         A difference on a domain viresad wrote is counted (viresad_cap_mismatches_total) and
         logged at most once a minute; the cap read becomes the one in force, so `apply`
-        writes viresad's again. With respect_manual_caps, a change to a cap that had been
-        read back as ours is someone else's: that domain is left alone until restart, the
-        cap they set becoming its original. A write never confirmed (xl said yes, the cap
-        did not move) is always written again.
+        writes viresad's again. A cap read that was in force before one of viresad's writes
+        since the last read-back means that write did not apply (xl said yes, the cap did
+        not move): it is always written again. Any other cap is someone else's: with
+        respect_manual_caps that domain is left alone until restart, the cap they set
+        becoming its original. (Caps that move every interval are still told apart: the
+        comparison is with the caps before the writes, not with a confirmed write.)
         """
         now = time.monotonic()
         # Control steps sit on the interval's grid with some jitter: half an interval of
@@ -235,6 +242,7 @@ class CapWriter:
         mismatched = []
         for ref, cap in actual.items():
             believed = self.in_force.get(ref)
+            before = self._before_writes.pop(ref, set())
             self.in_force[ref] = cap
             entry = entries.get(ref)
             if entry is None or not entry.written or believed is None:
@@ -244,7 +252,7 @@ class CapWriter:
                 continue
             self.metrics.cap_mismatches.inc()
             mismatched.append(f"{ref.name} (domid {ref.domid}) {cap}, viresad wrote {believed}")
-            if config.respect_manual_caps and ref in self.confirmed:
+            if config.respect_manual_caps and cap not in before:
                 self.hands_off.add(ref.name)
                 self.state.mark_unwritten(ref, cap)
                 log.warning(
@@ -406,6 +414,9 @@ class CapWriter:
                 self.metrics.cap_writes.labels("dry_run").inc()
                 self.in_force[info.ref] = cap  # what would be in force
                 continue
+            previous = self.in_force.get(info.ref)
+            if previous is not None:
+                self._before_writes.setdefault(info.ref, set()).add(previous)
             try:
                 self.backend.set_cap(info.ref, cap)
             except ValueError as err:  # the backend's own last-line check refused it

@@ -372,3 +372,38 @@ def test_a_domain_name_with_a_non_utf8_byte_stops_no_cap_write(tmp_path):
     assert w.apply(Config(), [DomainInfo(web, 2), DomainInfo(odd, 2)], [50.0, 30.0], [P, P])
     assert be.caps == {web: 50, odd: 30}
     assert store_at(tmp_path / "state.json").get(odd) == Entry("caf\udce9", 7, 40, True)
+
+
+@pytest.mark.parametrize("allocs", [[50] * 6, [50, 55, 60, 58, 62, 57]], ids=["steady", "moving"])
+def test_respect_manual_caps_holds_while_the_caps_keep_moving(allocs):
+    """With min_cap_change 1 a moving load changes the cap nearly every interval, so a
+    write is seldom read back unchanged: the operator's change must still win."""
+    cfg = build({"respect_manual_caps": True, "on_exit": "restore", "min_cap_change": 1}, "t")
+    w, be, r = writer(web=70)
+    w.readback_every_s = 0.0
+    for i, alloc in enumerate(allocs):
+        w.verify(cfg)
+        w.apply(cfg, [DomainInfo(r["web"], 2)], [float(alloc)], [P])
+        if i == 3:
+            be.caps[r["web"]] = 90  # xl sched-credit2 -d 1 -c 90, by hand
+    assert r["web"].name in w.hands_off and be.caps[r["web"]] == 90
+    be.calls.clear()
+    w.on_exit(cfg, {r["web"]})
+    assert be.calls == []  # on_exit keeps the operator's cap
+
+
+def test_with_respect_manual_caps_a_write_that_did_not_apply_is_written_again():
+    cfg = build({"respect_manual_caps": True, "min_cap_change": 1}, "t")
+    w, be, r = writer(web=70)
+    w.readback_every_s = 0.0
+    info = [DomainInfo(r["web"], 2)]
+    w.apply(cfg, info, [50.0], [P])
+    w.verify(cfg)  # confirmed
+    real_set = be.set_cap
+    be.set_cap = lambda ref, cap: be.calls.append(("set", ref, cap))  # exit 0, no change
+    w.apply(cfg, info, [55.0], [P])
+    w.verify(cfg)  # 50 read: the cap before viresad's write, so that write did not apply
+    assert not w.hands_off
+    be.set_cap = real_set
+    w.apply(cfg, info, [55.0], [P])
+    assert be.caps[r["web"]] == 55
