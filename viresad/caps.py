@@ -17,7 +17,7 @@ import math
 import queue
 import threading
 import time
-from collections.abc import Callable, Collection, Hashable, Mapping, Sequence
+from collections.abc import Callable, Collection, Hashable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -126,6 +126,22 @@ def run_bounded(
         return dict(results)
 
 
+def split_absent(
+    refs: Iterable[DomainRef], present: Collection[DomainRef]
+) -> tuple[list[DomainRef], list[DomainRef]]:
+    """Of the `refs` not `present`: the instances surely gone (their name now has another
+    domid, or their domid another name: rebooted, re-created) and those simply not listed
+    (perhaps a row skipped as malformed: an original must not be lost on one listing)."""
+    names = {r.name for r in present}
+    domids = {r.domid for r in present}
+    gone, unlisted = [], []
+    for ref in refs:
+        if ref in present:
+            continue
+        (gone if ref.name in names or ref.domid in domids else unlisted).append(ref)
+    return gone, unlisted
+
+
 class CapWriter:
     def __init__(
         self,
@@ -173,18 +189,14 @@ class CapWriter:
         another domid or their domid another name (rebooted, re-created); when simply not
         listed, after ABSENT_READS read-backs in a row (a listing row skipped as malformed
         must not lose an original)."""
-        names = {r.name for r in present}
-        domids = {r.domid for r in present}
-        gone = []
-        for ref in self.state.entries():
-            if ref in present:
-                self._absent.pop(ref, None)
-            elif ref.name in names or ref.domid in domids:
+        entries = self.state.entries()
+        gone, unlisted = split_absent(entries, present)
+        for ref in entries.keys() & present.keys():
+            self._absent.pop(ref, None)
+        for ref in unlisted:
+            self._absent[ref] = self._absent.get(ref, 0) + 1
+            if self._absent[ref] >= ABSENT_READS:
                 gone.append(ref)
-            else:
-                self._absent[ref] = self._absent.get(ref, 0) + 1
-                if self._absent[ref] >= ABSENT_READS:
-                    gone.append(ref)
         if gone:
             for ref in gone:
                 self._absent.pop(ref, None)

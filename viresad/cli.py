@@ -301,7 +301,7 @@ def _apply_in_chunks(
 def _run_state_command(mode: str, config_path: str) -> int:
     """`viresad restore|uncap`: apply the state file's originals (or no cap) to the domains
     viresad capped, for an operator removing viresad. 0 when every one is done."""
-    from viresad.caps import exit_targets
+    from viresad.caps import exit_targets, split_absent
     from viresad.daemon import make_backend, setup_logging
     from viresad.state import Identity, StateStore
 
@@ -336,9 +336,17 @@ def _run_state_command(mode: str, config_path: str) -> int:
         except BackendError as err:
             print(f"viresad: error: {mode}: cannot read the domains: {err}", file=sys.stderr)
             return EXIT_FAILED
-        gone = [r for r in entries if r not in caps]
+        # The daemon's rule: an entry goes when its instance is surely gone; one simply not
+        # listed (a row skipped as malformed) is kept for the next run.
+        gone, unlisted = split_absent(entries, caps)
         for ref in gone:
             print(f"viresad {mode}: {ref.name} (domid {ref.domid}): gone, nothing to do")
+        for ref in unlisted:
+            print(
+                f"viresad: error: {mode}: {ref.name} (domid {ref.domid}): not listed (a row "
+                "skipped?): kept in the state file; run this again once it is listed",
+                file=sys.stderr,
+            )
         present = [e for r, e in entries.items() if r in caps]
         targets = exit_targets(mode, present)
         result = _apply_in_chunks(backend, mode, targets, caps)
@@ -356,7 +364,7 @@ def _run_state_command(mode: str, config_path: str) -> int:
     if not store.save():
         print(f"viresad: error: {config.state_file} could not be updated", file=sys.stderr)
         return EXIT_FAILED
-    return 0 if result.complete else EXIT_FAILED
+    return 0 if result.complete and not unlisted else EXIT_FAILED
 
 
 def main(argv: Sequence[str] | None = None) -> int:

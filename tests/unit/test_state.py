@@ -192,3 +192,35 @@ def test_a_relative_state_file_is_refused(value):
     ]
     assert build({"state_file": ""}, "t").state_file == ""
     assert Config().state_file == "/var/lib/viresad/state.json"
+
+
+def test_viresad_restore_keeps_the_entry_of_a_domain_missing_from_one_listing(
+    tmp_path, monkeypatch, capsys
+):
+    """The daemon's rule: an entry goes when the name has another domid or the domid another
+    name; a domain simply not listed (its row skipped as malformed) keeps its original."""
+    from support.scripted import ScriptedBackend
+
+    import viresad.daemon as daemon
+    from viresad import cli
+    from viresad.clock import ManualClock
+
+    path = tmp_path / "state.json"
+    store = StateStore(path, Identity.here("fake"))
+    store.put([Entry("web", 5, 70, True), Entry("db", 6, 30, True), Entry("old", 7, 20, True)])
+    assert store.save()
+    config = tmp_path / "c.yaml"
+    config.write_text(f"backend: fake\nstate_file: {path}\n")
+    be = ScriptedBackend(ManualClock())
+    web, db = be.add("web", 5, 0.0, cap=50), be.add("db", 6, 0.0, cap=50)
+    be.add("old", 9, 0.0, cap=0)  # "old" rebooted: a new domid, its instance is gone
+    listed = be.read_caps
+    be.read_caps = lambda: {r: c for r, c in listed().items() if r != db}  # db's row skipped
+    monkeypatch.setattr(daemon, "make_backend", lambda _config: (be, None))
+    assert cli.main(["restore", "--config", str(config)]) == 1
+    out, err = capsys.readouterr()
+    assert "old (domid 7): gone" in out and "db (domid 6): not listed" in err
+    assert be.caps[web] == 70 and be.caps[db] == 50
+    assert StateStore.open(path, Identity.here("fake")).entries() == {
+        DomainRef("db", 6): Entry("db", 6, 30, True)
+    }
