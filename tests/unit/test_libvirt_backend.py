@@ -9,6 +9,7 @@ import subprocess
 import sys
 import time
 
+import numpy as np
 import pytest
 from support import fake_libvirt
 from support.fake_libvirt import FakeHost
@@ -22,9 +23,12 @@ from viresad.backends.libvirt import (
     LibvirtConfig,
     instance_id,
 )
+from viresad.caps import CapWriter
 from viresad.cli import main
 from viresad.clock import ManualClock
-from viresad.config import ConfigError, build
+from viresad.config import Config, ConfigError, build
+from viresad.metrics import ErrorLog, Metrics
+from viresad.params import FilterParams
 
 LIVE = fake_libvirt.VIR_DOMAIN_AFFECT_LIVE
 
@@ -188,8 +192,9 @@ def test_no_global_quota_is_unsupported_and_vcpu_mode_works_there():
     b = env.backend()
     b.start()
     web = ref(b.poll(), "web")
-    assert b.read_caps() == {}
-    [err] = b.drain_errors()
+    with pytest.raises(BackendError) as info:
+        b.read_caps()
+    err = info.value
     assert (err.operation, err.kind) == ("read_caps", "unsupported") and "global_quota" in str(err)
     env2 = Env(cap_mode="vcpu")
     env2.host.has_global = False
@@ -371,7 +376,7 @@ def test_hung_calls_are_bounded_then_fail_at_once():
         assert time.monotonic() < deadline, errors
 
 
-def test_read_caps_stops_at_a_connection_that_hangs():
+def test_read_caps_fails_whole_at_a_connection_that_hangs():
     env = Env(timeout_s=0.1)
     for name in ("a", "b", "c"):
         env.host.run(name, 50)
@@ -380,10 +385,95 @@ def test_read_caps_stops_at_a_connection_that_hangs():
     b.poll()
     env.host.hang("lookupByUUIDString")
     try:
-        assert b.read_caps() == {}
-        assert [(e.operation, e.kind) for e in b.drain_errors()] == [("read_caps", "timeout")]
+        with pytest.raises(BackendError) as info:
+            b.read_caps()
+        assert (info.value.operation, info.value.kind) == ("read_caps", "timeout")
+        assert [name for name, _ in env.host.calls].count("lookupByUUIDString") == 1
     finally:
         env.host.release()
+
+
+def test_read_caps_has_one_deadline_for_all_domains():
+    env = Env(timeout_s=0.3)
+    for name in ("a", "b", "c", "d"):
+        env.host.run(name, 50)
+    b = env.backend()
+    b.start()
+    b.poll()
+    lookup = fake_libvirt.FakeConnection.lookupByUUIDString
+
+    def slow(self, uuid):  # each domain answers within timeout_s, all four do not
+        time.sleep(0.12)
+        return lookup(self, uuid)
+
+    env.lv.connections[-1].lookupByUUIDString = slow.__get__(env.lv.connections[-1])
+    with pytest.raises(BackendError) as info:
+        b.read_caps()
+    assert (info.value.operation, info.value.kind) == ("read_caps", "timeout")
+
+
+@pytest.mark.parametrize(
+    ("method", "code", "kind"),
+    [
+        ("open", fake_libvirt.VIR_ERR_INTERNAL_ERROR, "spawn"),
+        ("lookupByUUIDString", fake_libvirt.VIR_ERR_SYSTEM_ERROR, "read"),
+        ("schedulerParametersFlags", fake_libvirt.VIR_ERR_ACCESS_DENIED, "permission"),
+    ],
+)
+def test_read_caps_never_answers_part_of_the_domains(method, code, kind):
+    """libvirtd down or one read refused: the read fails, so no domain looks gone."""
+    env = Env()
+    for name in ("a", "b"):
+        env.host.run(name, 50)
+    b = env.backend()
+    b.start()
+    b.poll()
+    assert len(b.read_caps()) == 2
+    b._conn = None  # as after libvirtd went away
+    for _ in range(2 if method != "open" else 5):
+        env.host.fail_next(method, code, "Failed to connect socket: Connection refused")
+    with pytest.raises(BackendError) as info:
+        b.read_caps()
+    assert (info.value.operation, info.value.kind) == ("read_caps", kind)
+
+
+def test_read_caps_leaves_out_only_the_domains_that_are_gone():
+    env = Env()
+    for name in ("a", "b", "c"):
+        env.host.run(name, 50)
+    b = env.backend()
+    b.start()
+    b.poll()
+    env.host.stop("b")
+    env.host.stop("c")
+    env.host.start("c")  # restarted: a new instance
+    assert {r.name for r in b.read_caps()} == {"a"}
+    kinds = sorted(e.kind for e in b.drain_errors())
+    assert kinds == ["identity", "not_found"]
+
+
+def test_the_daemon_keeps_the_originals_while_libvirtd_is_down():
+    """The CapWriter's read-backs with libvirtd gone prune nothing (finding: read_caps
+    returned {} and every original was dropped after three read-backs)."""
+    env = Env()
+    env.host.run("web", 50, vcpus=2).sched.update(global_period=100_000, global_quota=70_000)
+    b = env.backend()
+    b.start()
+    poll = env.tick(b)
+    metrics = Metrics()
+    writer = CapWriter(b, metrics, ErrorLog(metrics))
+    writer.readback_every_s = 0
+    writer.read_initial()
+    config = Config(backend="libvirt")
+    writer.apply(config, list(poll.domains), np.array([40.0]), [FilterParams()])
+    [entry] = writer.state.entries().values()
+    assert entry.original_pct == 70
+    for _ in range(50):
+        env.host.fail_next("open", fake_libvirt.VIR_ERR_INTERNAL_ERROR, "Connection refused")
+    b._conn = None
+    for _ in range(5):
+        writer.verify(config)
+    assert [e.original_pct for e in writer.state.entries().values()] == [70]
 
 
 def test_libvirt_errors_are_not_printed_by_libvirt_itself():
@@ -425,6 +515,7 @@ def test_close_closes_the_connection_and_is_final():
         ("libvirt:\n  cap_mode: emulator\n", "cap_mode: must be one of global, vcpu"),
         ("libvirt:\n  period_us: 10\n", "period_us: must be an integer in [1000, "),
         ("libvirt:\n  timeout_s: 0\n", "timeout_s: must be"),
+        ("libvirt:\n  timeout_s: 21\n", "timeout_s: must be"),  # within WatchdogSec=60
         ("libvirt:\n  keepalive_s: -1\n", "keepalive_s: must be"),
         ("libvirt:\n  uri: ''\n", "uri: must be a libvirt URI"),
         ("libvirt:\n  url: qemu:///system\n", "libvirt.url: unknown key"),

@@ -46,21 +46,25 @@ written to the instance the last poll saw: the domain is looked up by UUID and i
 checked first (else kind "identity"; a domain that is no longer running: "not_found").
 
 Time: every libvirt call runs on a worker thread and is waited for at most `timeout_s`
-(kind "timeout"). A timed-out call cannot be cancelled: its worker and its connection are
-abandoned (a daemon thread, still blocked) and the next call opens a new connection on a
-new worker; with `MAX_ABANDONED` of them still blocked, calls fail at once until one
-returns. With `keepalive_s` > 0 libvirt's default event loop runs in a daemon thread and
-the connection sends keepalive messages every `keepalive_s` (3 unanswered close it), so a
-hung libvirtd also ends the abandoned calls, with an error.
+(kind "timeout"; at most 20 s, well within the unit's WatchdogSec=60). A timed-out call
+cannot be cancelled: its worker and its connection are abandoned (a daemon thread, still
+blocked) and the next call opens a new connection on a new worker; with `MAX_ABANDONED` of
+them still blocked, calls fail at once until one returns. With `keepalive_s` > 0 libvirt's
+default event loop runs in a daemon thread and the connection sends keepalive messages
+every `keepalive_s` (3 unanswered close it), so a hung libvirtd also ends the abandoned
+calls, with an error.
 
 Errors (`BackendError`, operation: connect, poll, read_caps, set_cap, remove_cap), kinds by
 libvirt's error code: no such domain, not running -> not_found; access or authentication
-denied -> permission; unsupported operation or argument -> unsupported; operation or
-agent timeout, and our own deadline -> timeout; a connection that cannot be opened ->
-spawn; any other -> read (poll, read_caps) or write (set_cap, remove_cap). During polling
-(and per domain in `read_caps`, which stops at a timeout) they are recorded for
-`drain_errors()`, never raised. libvirt's default handler, which prints every error on
-stderr, is replaced by one that does nothing: the errors are raised and counted instead.
+denied -> permission; unsupported operation or argument -> unsupported; operation or agent
+timeout, and our own deadline -> timeout; a connection that cannot be opened -> spawn; any
+other -> read (poll, read_caps) or write (set_cap, remove_cap). During polling they are
+recorded for `drain_errors()`, never raised. `read_caps` is all or nothing: a domain that
+is gone (not_found, identity) is left out and its error recorded, any other failure (a
+timeout, no connection, a refused read) is raised, and the whole read has one deadline of
+`timeout_s` (a partial answer would read as domains gone, whose originals would be
+dropped). libvirt's default handler, which prints every error on stderr, is replaced by one
+that does nothing: the errors are raised and counted instead.
 
 Configuration: `LibvirtConfig`, the `libvirt:` section (registered as backend "libvirt" at
 the end of this module).
@@ -121,10 +125,11 @@ class LibvirtConfig:
     )
     timeout_s: float = setting(
         5.0,
-        "Time limit of one libvirt call.",
+        "Time limit of one libvirt call, and of one read of every domain's cap (well within "
+        "the systemd unit's WatchdogSec=60).",
         unit="s",
         minimum=0,
-        maximum=300,
+        maximum=20,
         min_open=True,
         restart=True,
     )
@@ -378,20 +383,33 @@ class LibvirtBackend:
             return Poll(domains=self._infos(), frames=frames)
 
     def read_caps(self) -> dict[DomainRef, int]:
-        """The cap of each domain the last poll saw (per-domain failures are recorded)."""
+        """The cap of each domain the last poll saw, within one deadline of timeout_s.
+
+        A domain that is gone (not_found, or restarted: identity) is absent and its error
+        recorded; any other failure fails the whole read (BackendError): a partial answer
+        would read as domains gone, and the caller would drop their originals."""
         with self._lock:
             caps: dict[DomainRef, int] = {}
             if not self._started or self._closed:
                 return caps
+            deadline = time.monotonic() + self.config.timeout_s
             for inst in list(self._instances.values()):
+                left_s = deadline - time.monotonic()
+                if left_s <= 0:
+                    raise BackendError(
+                        "read_caps",
+                        "timeout",
+                        f"{len(caps)} of {len(self._instances)} domains read within "
+                        f"{self.config.timeout_s:g} s: not answering a partial read",
+                    )
                 try:
-                    dom = self._domain(inst, "read_caps")
-                    params = self._call("read_caps", lambda d=dom: self._sched(d))
-                    caps[inst.ref] = self._cap_of(params, inst)
+                    params = self._read_sched(inst, left_s)
                 except BackendError as exc:
+                    if exc.kind not in ("not_found", "identity"):
+                        raise
                     self._record(exc)
-                    if exc.kind in ("timeout", "spawn"):
-                        break  # the connection is gone: the other domains would wait too
+                    continue
+                caps[inst.ref] = self._cap_of(params, inst)
             return caps
 
     def set_cap(self, domain: DomainRef, cap_pct: int) -> None:
@@ -436,8 +454,9 @@ class LibvirtBackend:
 
     # ------------------------------------------------------------------ calls
 
-    def _call(self, operation: str, fn: Callable[[], T]) -> T:
-        """fn on the worker within timeout_s; every failure as a BackendError."""
+    def _call(self, operation: str, fn: Callable[[], T], timeout_s: float | None = None) -> T:
+        """fn on the worker within timeout_s (the config's by default); every failure as a
+        BackendError."""
         self._abandoned = [w for w in self._abandoned if w.blocked]
         if self._worker is None:
             if len(self._abandoned) >= MAX_ABANDONED:
@@ -448,7 +467,7 @@ class LibvirtBackend:
                 )
             self._worker = _Worker()
         try:
-            return self._worker.call(fn, self.config.timeout_s)
+            return self._worker.call(fn, timeout_s or self.config.timeout_s)
         except TimeoutError as exc:
             # The blocked call cannot be cancelled: leave it its worker and connection.
             self._worker.stop()
@@ -567,6 +586,11 @@ class LibvirtBackend:
         """The libvirt domain of `inst`, checked to be that instance (same UUID, same ID)."""
         conn = self._connection(operation)
         dom, libvirt_id = self._call(operation, lambda: _by_uuid(conn, inst.uuid))
+        self._check_id(inst, libvirt_id, operation)
+        return dom
+
+    @staticmethod
+    def _check_id(inst: _Instance, libvirt_id: int | None, operation: str) -> None:
         if libvirt_id != inst.libvirt_id:
             if libvirt_id is None or libvirt_id < 0:
                 raise BackendError(
@@ -578,10 +602,21 @@ class LibvirtBackend:
                 f"domain {inst.ref.name!r} was restarted (libvirt id {inst.libvirt_id} -> "
                 f"{libvirt_id}) since the last poll: not writing",
             )
-        return dom
 
-    def _sched(self, dom: Any) -> dict[str, Any]:
-        return dict(dom.schedulerParametersFlags(self._lv.VIR_DOMAIN_AFFECT_LIVE))
+    def _read_sched(self, inst: _Instance, timeout_s: float) -> dict[str, Any]:
+        """The live scheduler parameters of `inst`: lookup, ID check and read in one call."""
+        conn = self._connection("read_caps")
+        flags = self._lv.VIR_DOMAIN_AFFECT_LIVE
+
+        def read() -> tuple[int | None, dict[str, Any]]:
+            dom, libvirt_id = _by_uuid(conn, inst.uuid)
+            if libvirt_id != inst.libvirt_id:
+                return libvirt_id, {}
+            return libvirt_id, dict(dom.schedulerParametersFlags(flags))
+
+        libvirt_id, params = self._call("read_caps", read, timeout_s)
+        self._check_id(inst, libvirt_id, "read_caps")
+        return params
 
     def _cap_of(self, params: dict[str, Any], inst: _Instance) -> int:
         quota, period = params.get(self._quota_key), params.get(self._period_key)
