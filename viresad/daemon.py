@@ -24,7 +24,7 @@ from viresad.config import Config, ConfigError, load
 from viresad.loop import ControlLoop
 from viresad.metrics import Metrics, Snapshot, serve
 from viresad.sdnotify import Notifier
-from viresad.state import for_daemon
+from viresad.state import StateLocked, for_daemon
 
 log = logging.getLogger("viresad")
 
@@ -108,11 +108,15 @@ def run_daemon(config: Config, config_path: str) -> int:
     signal.signal(signal.SIGINT, on_stop)
     signal.signal(signal.SIGHUP, on_hup)
 
+    try:
+        state = for_daemon(config.state_file, config.backend)
+    except StateLocked as exc:
+        log.error("%s: not starting", exc)
+        return 1
     metrics = Metrics()
     backend, clock = make_backend(config)
     for collector in backend.collectors():
         metrics.add_collector(collector)
-    state = for_daemon(config.state_file, config.backend)
     server = None
     address = config.metrics.address
     failure: list[BaseException] = []

@@ -98,6 +98,11 @@ class StateError(Exception):
     """A state file that is not a valid one of ours (the message says why)."""
 
 
+class StateLocked(Exception):
+    """Another live viresad holds the state file's lock (flock ends with its process): a
+    second controller would fight it over every cap, so the daemon does not start."""
+
+
 def _is_int(value: object) -> bool:
     return isinstance(value, int) and not isinstance(value, bool)
 
@@ -203,14 +208,23 @@ class StateStore:
         if self.path is None:
             return None
         for tmp in self.path.parent.glob(f".{self.path.name}.tmp-*"):  # a save killed midway
-            tmp.unlink(missing_ok=True)
+            try:
+                tmp.unlink(missing_ok=True)
+            except OSError as exc:  # not ours to remove (a directory, no permission)
+                log.warning("state file %s: cannot remove %s: %s", self.path, tmp, exc)
         try:
             with open(self.path, "rb") as fh:
                 data = fh.read(MAX_BYTES + 1)
         except FileNotFoundError:
             return None
         except OSError as exc:
-            log.error("state file %s: cannot read: %s (starting without it)", self.path, exc)
+            log.error(
+                "state file %s: cannot read: %s (kept in memory only: a save must not replace "
+                "a file that may hold originals; a crash now loses the caps found)",
+                self.path,
+                exc,
+            )
+            self.path = None
             return f"cannot read: {exc}"
         try:
             if len(data) > MAX_BYTES:
@@ -272,7 +286,22 @@ class StateStore:
             os.close(fd)
             return False
         self._lock_fd = fd
+        try:  # who holds it, for the message of the one refused
+            os.ftruncate(fd, 0)
+            os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        except OSError:
+            pass
         return True
+
+    def lock_holder(self) -> str:
+        """The pid written in the lock file by the process holding it ("" when unknown)."""
+        if self.path is None:
+            return ""
+        try:
+            text = self.path.with_name(self.path.name + ".lock").read_text("ascii", "replace")
+        except OSError:
+            return ""
+        return text.strip()[:20]
 
     def save(self) -> bool:
         """Write the entries if they changed since the last save. False on a file error."""
@@ -320,8 +349,9 @@ def in_memory(backend: str) -> StateStore:
 
 
 def for_daemon(state_file: str, backend: str) -> StateStore:
-    """The daemon's store: the file locked and read, else (no directory, locked by another
-    viresad, unreadable) in memory with the reason logged. Never raises."""
+    """The daemon's store: the file locked and read, else (no directory, cannot lock,
+    unreadable) in memory with the reason logged. Raises StateLocked when another viresad
+    holds the lock, and nothing else."""
     identity = Identity.here(backend)
     if not state_file:
         return StateStore(None, identity)
@@ -340,7 +370,15 @@ def for_daemon(state_file: str, backend: str) -> StateStore:
         log.error("state file %s: cannot lock: %s (kept in memory only)", path, exc)
         return StateStore(None, identity)
     if not locked:
-        log.error("state file %s is locked by another viresad process: kept in memory only", path)
-        return StateStore(None, identity)
-    store.load()
+        holder = store.lock_holder()
+        raise StateLocked(
+            f"state file {path} is locked by another viresad process"
+            + (f" (pid {holder})" if holder else "")
+            + ": two would fight over the caps; stop it first"
+        )
+    try:
+        store.load()
+    except Exception:  # load handles what it expects; anything else must not stop control
+        log.exception("state file %s: cannot load (kept in memory only)", path)
+        store.path = None
     return store

@@ -245,3 +245,14 @@ def test_viresad_restore_on_a_corrupt_state_file_fails_and_sets_it_aside(host):
     out = run_cli(host, "restore")
     assert out.returncode == 1 and "not trusted" in out.stderr and "nothing done" in out.stderr
     assert list(host.state_file.parent.glob("state.json.corrupt-*"))
+
+
+def test_a_second_daemon_on_the_same_state_file_exits_1_and_the_first_keeps_control(host):
+    first = host.start(on_exit="restore")
+    first.wait_for(r"interval 1")
+    second = host.daemon(host.config(on_exit="restore"))
+    host.procs.append(second)
+    assert second.proc.wait(30) == 1
+    line = second.wait_for(r"locked by another viresad process \(pid (\d+)\)")
+    assert int(line.group(1)) == first.proc.pid
+    assert first.proc.poll() is None

@@ -2,6 +2,7 @@
 
 import json
 import logging
+import os
 from dataclasses import replace
 
 import pytest
@@ -13,6 +14,7 @@ from viresad.state import (
     VERSION,
     Entry,
     Identity,
+    StateLocked,
     StateStore,
     for_daemon,
     parse,
@@ -144,9 +146,28 @@ def test_the_daemon_store_locks_and_reads_its_file(tmp_path, caplog):
     saved(path, WEB, identity=identity)
     store = for_daemon(str(path), "xen")
     assert store.path == path and store.entries() == {WEB.ref: WEB}
+    with pytest.raises(
+        StateLocked, match=rf"locked by another viresad process \(pid {os.getpid()}\)"
+    ):
+        for_daemon(str(path), "xen")  # a second controller would fight the first
+
+
+def test_the_daemon_store_survives_a_directory_among_its_temp_files(tmp_path, caplog):
+    (tmp_path / ".state.json.tmp-123-456").mkdir()  # not a save killed midway: not ours
+    with caplog.at_level(logging.WARNING, "viresad.state"):
+        store = for_daemon(str(tmp_path / "state.json"), "xen")
+    assert store.path == tmp_path / "state.json" and "cannot remove" in caplog.text
+
+
+def test_an_unreadable_state_file_is_never_replaced(tmp_path, caplog):
+    path = tmp_path / "state.json"
+    path.mkdir()  # open() fails with an OSError other than "not found"
+    (path / "keep").write_text("x")
     with caplog.at_level(logging.ERROR, "viresad.state"):
-        other = for_daemon(str(path), "xen")
-    assert other.path is None and "locked by another viresad" in caplog.text
+        store = for_daemon(str(path), "xen")
+    assert store.path is None and "cannot read" in caplog.text
+    store.put([WEB])
+    assert store.save() and (path / "keep").read_text() == "x"
 
 
 def test_a_save_that_fails_is_reported_not_raised(tmp_path, caplog):
