@@ -155,8 +155,10 @@ class DomainTracker:
     def info(self, name: str) -> DomainInfo:
         return self._identity[name]
 
-    def refs(self) -> set[DomainRef]:
-        return {info.ref for info in self._identity.values()}
+    def refs(self) -> frozenset[DomainRef]:
+        """The current instances, from a copy: on_exit calls this from another thread while
+        the control thread may change the tracker (dict.copy is one step under the GIL)."""
+        return frozenset(info.ref for info in self._identity.copy().values())
 
     def measured(self) -> Measured:
         names = [n for n in self._count if n in self._identity]

@@ -199,5 +199,6 @@ class ControlLoop:
 
     def on_exit(self, deadline: float | None = None) -> ExitResult | None:
         """Apply on_exit until `deadline`: leave the caps, restore those found before
-        viresad first wrote them (the state file), or uncap."""
+        viresad first wrote them (the state file), or uncap. Called from the main thread
+        while the control thread may still run: it works on a snapshot of the domains."""
         return self._caps.on_exit(self.config, self._domains.refs(), deadline)

@@ -407,3 +407,34 @@ def test_with_respect_manual_caps_a_write_that_did_not_apply_is_written_again():
     be.set_cap = real_set
     w.apply(cfg, info, [55.0], [P])
     assert be.caps[r["web"]] == 55
+
+
+def test_on_exit_restores_while_the_control_thread_changes_the_domains():
+    """on_exit runs on the main thread while the control thread may still track domains: a
+    change during its look at them must not raise (nothing would be restored)."""
+    from support.scripted import interval
+
+    from viresad.backends.base import DomainRef
+    from viresad.loop import ControlLoop
+
+    clock = ManualClock()
+    be = ScriptedBackend(clock)
+    web = be.add("web", 3, 40.0, cap=80)
+    loop = ControlLoop(build({"on_exit": "restore"}, "t"), be, clock, Metrics(process=False))
+    loop.start()
+    interval(loop, clock, 3)
+    assert be.caps[web] != 80
+    tracked = loop._domains._identity
+    real = tracked["web"]
+
+    class Racing:  # reading it is when the control thread changes the tracker
+        @property
+        def ref(self) -> DomainRef:
+            tracked["late"] = DomainInfo(DomainRef("late", 9), 1)
+            return real.ref
+
+        max_vcpus = real.max_vcpus
+
+    tracked["web"] = Racing()
+    result = loop.on_exit()
+    assert result is not None and result.done == (web,) and be.caps[web] == 80
