@@ -26,7 +26,7 @@ from typing import Any
 import yaml
 
 from viresad import backends
-from viresad.declare import check, declaration, setting
+from viresad.declare import check, declaration, setting, shown
 from viresad.params import MAX_ALLOCATION_PCT, FilterParams, GroupSpec, group_params
 
 ON_EXIT = ("leave", "restore", "uncap")
@@ -236,6 +236,15 @@ def _compose(text: str, source: str) -> tuple[Any, dict[Path_, tuple[int, int]],
                 problem=f"cannot read the value {n.value!r:.60}: {exc}", problem_mark=n.start_mark
             ) from None
 
+    def key(n: yaml.ScalarNode) -> str:
+        value = scalar(n)
+        try:
+            return str(value)
+        except ValueError:  # an integer of more than 4300 digits (`? 0xfff...`)
+            raise yaml.constructor.ConstructorError(
+                problem=f"a key must be a name, got {shown(value)}", problem_mark=n.start_mark
+            ) from None
+
     def convert(n: yaml.Node, path: Path_, depth: int) -> Any:
         nonlocal visited
         visited += 1
@@ -258,7 +267,7 @@ def _compose(text: str, source: str) -> tuple[Any, dict[Path_, tuple[int, int]],
                         problem="a key must be a plain value, not a mapping or a list",
                         problem_mark=key_node.start_mark,
                     )
-                key_s = str(scalar(key_node))
+                key_s = key(key_node)
                 kp = (*path, key_s)
                 here = (key_node.start_mark.line + 1, key_node.start_mark.column + 1)
                 if key_s in out:
@@ -352,7 +361,7 @@ class Check:
         if self.typed(value, path, "str") is None:
             return None
         if value not in options:
-            self.err(path, f"must be one of {', '.join(options)}, got {value!r}")
+            self.err(path, f"must be one of {', '.join(options)}, got {_short(value)}")
             return None
         return value
 
@@ -365,11 +374,11 @@ class Check:
         for i, item in enumerate(value):
             if isinstance(item, str) and item:
                 if item in seen:
-                    self.err((*path, str(i)), f"{item!r} is listed twice")
+                    self.err((*path, str(i)), f"{_short(item)} is listed twice")
                 seen.add(item)
                 out.append(item)
             else:
-                self.err((*path, str(i)), f"must be a non-empty domain name, got {item!r}")
+                self.err((*path, str(i)), f"must be a non-empty domain name, got {_short(item)}")
         return out
 
     def dataclass_fields(self, cls: type, raw: dict[str, Any], path: Path_, skip=()) -> dict:
@@ -439,11 +448,9 @@ def _looks_numeric(text: str) -> bool:
 
 
 def _short(value: Any, limit: int = 60) -> str:
-    """repr() of a value for a problem, cut to `limit` characters (a number of 400 digits)."""
-    if isinstance(value, int) and not isinstance(value, bool) and abs(value) > 10**limit:
-        return f"an integer of {len(str(abs(value)))} digits"
-    text = repr(value)
-    return text if len(text) <= limit else text[: limit - 3] + "..."
+    """repr() of a value for a problem, cut to `limit` characters (a number of 400 digits,
+    or of 6,000: Python refuses to print that one)."""
+    return shown(value, limit)
 
 
 FILTER_KEYS = tuple(f.name for f in fields(FilterParams))

@@ -134,6 +134,18 @@ def _in_range(f: Field, value: float) -> bool:
     return ok and (hi is None or (value < hi if d["max_open"] else value <= hi))
 
 
+def shown(value: Any, limit: int = 60) -> str:
+    """repr() of a value for a problem, at most `limit` characters: a huge integer (Python
+    refuses to print one of more than 4300 digits) as its number of digits."""
+    if isinstance(value, int) and not isinstance(value, bool) and value.bit_length() > 3 * limit:
+        magnitude = abs(value)
+        digits = int((magnitude.bit_length() - 1) * math.log10(2)) + 1  # at most one too few
+        digits += magnitude >= 10**digits
+        return f"an integer of {digits} digits"
+    text = repr(value)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
 def check(f: Field, value: Any) -> str | None:
     """What is wrong with `value` for the declared field `f`, or None when it is allowed."""
     d = declaration(f)
@@ -142,23 +154,23 @@ def check(f: Field, value: Any) -> str | None:
         return None
     if d["choices"]:
         if value not in d["choices"]:
-            return f"must be one of {', '.join(d['choices'])}, got {value!r}"
+            return f"must be one of {', '.join(d['choices'])}, got {shown(value)}"
         return None
     if kind is bool and not isinstance(value, bool):
-        return f"must be true or false, got {value!r}"
+        return f"must be true or false, got {shown(value)}"
     if kind is int:
         ok = isinstance(value, int) and not isinstance(value, bool) and _in_range(f, value)
         if not ok:
             b = bounds(f)
             where = f" in {b}" if _two_sided(f) else f" {b}" if b else ""
-            return f"must be an integer{where}, got {value!r}"
+            return f"must be an integer{where}, got {shown(value)}"
     if kind is float:
         number = isinstance(value, int | float) and not isinstance(value, bool)
         if not (number and math.isfinite(value) and _in_range(f, value)):
             b = bounds(f)
             if _two_sided(f):
-                return f"must be in {b}, got {value!r}"
-            return f"must be a finite number{' ' + b if b else ''}, got {value!r}"
+                return f"must be in {b}, got {shown(value)}"
+            return f"must be a finite number{' ' + b if b else ''}, got {shown(value)}"
     if kind is str and not isinstance(value, str):
-        return f"must be a string, got {value!r}"
+        return f"must be a string, got {shown(value)}"
     return None

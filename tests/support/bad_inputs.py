@@ -84,6 +84,18 @@ INVALID = [
     ("controller:\n  theta: 1.0e+300\n", ["controller.theta", "[0, 1000000]"]),
     ("min_cap_change: 10000000000000\n", ["min_cap_change", "[1, 409600]"]),
     ("controller:\n  p0: " + "9" * 400 + "\n", ["controller.p0", "an integer of 400 digits"]),
+    # integers Python refuses to print (over 4300 digits), and long strings: one short line
+    ("? 0x" + "f" * 5000 + "\n: 1\n", ["1:3", "a key must be a name", "integer of 6021 digits"]),
+    (
+        "domains:\n  ? 0x" + "f" * 5000 + "\n  : {c: 0.5}\n",
+        ["2:5", "a key must be a name", "an integer of 6021 digits"],
+    ),
+    ("interval: 0x" + "f" * 5000 + "\n", ["1:1", "interval", "an integer of 6021 digits"]),
+    ("log_level: 0x" + "f" * 5000 + "\n", ["1:1", "log_level", "an integer of 6021 digits"]),
+    ("controller:\n  p0: 0x" + "f" * 4000 + "\n", ["2:3", "controller.p0", "of 4817 digits"]),
+    ("min_cap_change: 1" + "0" * 4000 + "\n", ["min_cap_change", "an integer of 4001 digits"]),
+    ("log_level: " + "x" * 5000 + "\n", ["1:1", "log_level", "must be one of", "xxx..."]),
+    ("exclude: [" + "x" * 5000 + ", " + "x" * 5000 + "]\n", ["exclude.1", "listed twice"]),
     ("metrics:\n  listen: 'localhost:99999999999'\n", ["metrics.listen", "HOST:PORT"]),
     ("metrics:\n  listen: 'localhost:\u00b2'\n", ["metrics.listen", "HOST:PORT"]),
     ("metrics:\n  listen: 9717\n", ["metrics.listen", "must be a string"]),
