@@ -86,6 +86,13 @@ def _response(status: str, content_type: str, body: bytes, extra: tuple[str, ...
     return ("\r\n".join(head) + "\r\n\r\n").encode("ascii") + body
 
 
+def _unavailable() -> Page:
+    """What /metrics serves until a rendering succeeds (every one so far has failed)."""
+    body = b"viresad: no metrics yet: rendering them failed (see the daemon's log)\n"
+    response = _response("503 Service Unavailable", "text/plain; charset=utf-8", body)
+    return Page(body=body, identity=response, gzipped=response, rendered_at_s=time.monotonic())
+
+
 def _head_only(response: bytes) -> bytes:
     return response[: response.index(b"\r\n\r\n") + 4]
 
@@ -106,7 +113,8 @@ class Renderer:
         self._rendered = 0  # the value of `published` when the last render started
         self._rendered_at_s = 0.0  # when the last render (even a failed one) ended
         self.renders = 0
-        self.page = self.render_now()  # the first scrape finds a page
+        self.page = _unavailable()  # kept if the first rendering fails (a collector raises)
+        self.render_now()  # the first scrape finds a page
 
     def fresh(self) -> bool:
         age_s = time.monotonic() - self._rendered_at_s

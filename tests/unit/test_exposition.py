@@ -161,6 +161,26 @@ def test_a_failing_collector_keeps_the_last_good_page(caplog):
     ) == 1  # once a minute
 
 
+def test_a_collector_failing_from_the_start_gives_503_until_it_renders(caplog):
+    counting = Counting()
+    counting.fail = True
+    registry = CollectorRegistry()
+    registry.register(counting)
+    with caplog.at_level(logging.ERROR, "viresad.exposition"):
+        srv = start_server(registry, "127.0.0.1", 0)  # the daemon starts all the same
+    try:
+        head, body = get(srv.server_port)
+        assert head.startswith(b"HTTP/1.1 503 ") and b"rendering them failed" in body
+        head, body = get(srv.server_port, "/metrics", "Accept-Encoding: gzip")
+        assert head.startswith(b"HTTP/1.1 503 ") and header(head, "Content-Encoding") is None
+        counting.fail = False
+        srv.renderer.poke()  # as at the next published snapshot
+        head, body = get(srv.server_port)
+        assert head.startswith(b"HTTP/1.1 200 ") and b"viresad_test_" in body
+    finally:
+        srv.shutdown()
+
+
 def test_head_index_404_405_400_and_query_string(server):
     srv = server()
     port = srv.server_port
