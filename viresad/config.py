@@ -172,9 +172,12 @@ class _Limit(yaml.MarkedYAMLError):
 
 
 class _DepthLimit:
-    """Refuses documents nested deeper than MAX_DEPTH, in PyYAML's (Python) composer."""
+    """Refuses documents nested deeper than MAX_DEPTH, or of more than MAX_NODES values, in
+    PyYAML's (Python) composer: as it goes, so a flat 1 MiB list costs its first 50,000
+    values, not a whole node tree (2.7 s and 214 MB for `exclude: [a,a,...]`)."""
 
     _depth = 0
+    _values = 0  # composed nodes that are not mapping keys (an alias counts once here)
 
     def compose_node(self, parent: Any, index: Any) -> Any:
         self._depth += 1
@@ -182,6 +185,11 @@ class _DepthLimit:
             if self._depth > MAX_DEPTH:
                 mark = self.peek_event().start_mark  # type: ignore[attr-defined]
                 raise _Limit(problem=f"nested deeper than {MAX_DEPTH} levels", problem_mark=mark)
+            if not (index is None and isinstance(parent, yaml.MappingNode)):
+                self._values += 1
+                if self._values > MAX_NODES:
+                    mark = self.peek_event().start_mark  # type: ignore[attr-defined]
+                    raise _Limit(problem=f"more than {MAX_NODES} values", problem_mark=mark)
             return super().compose_node(parent, index)  # type: ignore[misc]
         finally:
             self._depth -= 1

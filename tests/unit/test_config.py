@@ -6,6 +6,7 @@ import subprocess
 import sys
 
 import pytest
+import yaml
 from support.bad_inputs import INVALID
 from support.paths import REPO
 from support.scripted import ScriptedBackend
@@ -163,6 +164,33 @@ def test_an_alias_bomb_is_refused(tmp_path):
         r"\(after alias expansion\)",
         problem,
     ), problem
+
+
+@pytest.mark.parametrize(
+    "text",
+    [
+        "exclude: [" + "a," * (4 * MAX_NODES) + "a]\n",  # flow, 0.4 MB
+        "exclude:\n" + "- a\n" * (4 * MAX_NODES),  # block
+        "exclude: [" + "{}," * (4 * MAX_NODES) + "{}]\n",
+    ],
+)
+def test_a_flat_file_past_the_value_limit_is_refused_as_it_is_composed(tmp_path, monkeypatch, text):
+    """The composer stops at MAX_NODES values: the rest of the file is never made into nodes
+    (a 1 MiB list cost 2.7 s and 214 MB when the limit applied to the whole tree)."""
+    path = tmp_path / "host.yaml"
+    path.write_text(text)
+    made = 0
+    for cls in (yaml.nodes.ScalarNode, yaml.nodes.CollectionNode):
+
+        def counting_init(self, *args, real_init=cls.__init__, **kwargs):
+            nonlocal made
+            made += 1
+            real_init(self, *args, **kwargs)
+
+        monkeypatch.setattr(cls, "__init__", counting_init)
+    [problem] = _problems(path)
+    assert f"not valid YAML: more than {MAX_NODES} values" in problem, problem
+    assert made <= MAX_NODES + 10, made
 
 
 @pytest.mark.parametrize(
