@@ -21,6 +21,7 @@ from viresad.backends.libvirt import (
     MAX_ABANDONED,
     LibvirtBackend,
     LibvirtConfig,
+    _quota_pct,
     instance_id,
 )
 from viresad.caps import CapWriter
@@ -136,22 +137,52 @@ def test_global_mode_writes_global_quota_live_and_caps_the_whole_domain():
 
 
 def test_vcpu_mode_divides_the_cap_over_the_vcpus():
-    env = Env(cap_mode="vcpu", period_us=50_000)
+    env = Env(cap_mode="vcpu", period_us=200_000)
     env.host.run("db", 400, vcpus=4)
     b = env.backend()
     b.start()
     db = ref(env.tick(b), "db")
     b.set_cap(db, 200)
-    assert env.writes() == [({"vcpu_period": 50_000, "vcpu_quota": 25_000}, LIVE)]
+    assert env.writes() == [({"vcpu_period": 200_000, "vcpu_quota": 100_000}, LIVE)]
     assert b.read_caps() == {db: 200}
-    assert usage(env.tick(b))["db"] == pytest.approx(200.0)  # 4 x 25 ms per 50 ms
-    b.set_cap(db, 150)  # 37.5 % of a period per vCPU, rounded to 18750 us
-    assert env.host._named("db").sched["vcpu_quota"] == 18_750
-    b.set_cap(db, 1)  # below the kernel's 1 ms per vCPU: 1000 us each, reads as 8 %
-    assert env.host._named("db").sched["vcpu_quota"] == 1000 and b.read_caps() == {db: 8}
+    assert usage(env.tick(b))["db"] == pytest.approx(200.0)  # 4 x 100 ms per 200 ms
+    b.set_cap(db, 150)  # 37.5 % of a period per vCPU
+    assert env.host._named("db").sched["vcpu_quota"] == 75_000
     b.remove_cap(db)
     assert env.host._named("db").sched["vcpu_quota"] == -1 and b.read_caps() == {db: 0}
     assert env.host._named("db").sched["global_quota"] == -1
+
+
+def test_a_cap_below_the_kernels_floor_reads_back_as_written_no_rewrite_loop():
+    """vcpu mode, 4 vCPUs: cap 1 % is 500 us per vCPU, below the kernel's 1000 us; 1000 us
+    is written (2 % in force) and the read-back says 1, what viresad wrote, so the daemon
+    does not see a mismatch and write it again at every interval."""
+    env = Env(cap_mode="vcpu", period_us=200_000)
+    env.host.run("db", 400, vcpus=4)
+    b = env.backend()
+    b.start()
+    db = ref(env.tick(b), "db")
+    b.set_cap(db, 1)
+    assert env.host._named("db").sched["vcpu_quota"] == 1000
+    assert b.read_caps() == {db: 1}
+    env.host._named("db").sched["vcpu_quota"] = 2000  # an operator's own value reads as it is
+    assert b.read_caps() == {db: 4}
+    b.remove_cap(db)
+    env.host._named("db").sched["vcpu_quota"] = 1000  # not viresad's write any more
+    assert b.read_caps() == {db: 2}
+
+
+def test_in_global_mode_every_cap_from_1_percent_reads_back_as_written():
+    env = Env(period_us=100_000)  # the smallest period: 1 % is the kernel's 1000 us
+    env.host.run("db", 400, vcpus=4)
+    b = env.backend()
+    b.start()
+    db = ref(env.tick(b), "db")
+    for cap in (1, 2, 3, 99, 101, 399, 400):
+        b.set_cap(db, cap)
+        assert b.read_caps() == {db: cap}
+        # and so it reads in another process too, which knows nothing of the writes
+        assert _quota_pct(env.host._named("db").sched["global_quota"], 100_000, 1) == cap
 
 
 def test_read_caps_reads_what_an_operator_set_and_unlimited_forms():
@@ -513,7 +544,8 @@ def test_close_closes_the_connection_and_is_final():
     ("text", "fragment"),
     [
         ("libvirt:\n  cap_mode: emulator\n", "cap_mode: must be one of global, vcpu"),
-        ("libvirt:\n  period_us: 10\n", "period_us: must be an integer in [1000, "),
+        ("libvirt:\n  period_us: 10\n", "period_us: must be an integer in [100000, "),
+        ("libvirt:\n  period_us: 99999\n", "period_us: must be an integer in [100000, "),
         ("libvirt:\n  timeout_s: 0\n", "timeout_s: must be"),
         ("libvirt:\n  timeout_s: 21\n", "timeout_s: must be"),  # within WatchdogSec=60
         ("libvirt:\n  keepalive_s: -1\n", "keepalive_s: must be"),

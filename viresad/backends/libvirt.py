@@ -26,14 +26,17 @@ backwards give no sample. `DomainInfo.max_vcpus` is the stats' `vcpu.current`.
 Caps: `setSchedulerParametersFlags(..., VIR_DOMAIN_AFFECT_LIVE)`, in the mode `cap_mode`:
 
 * `global` (default): `global_period` = `period_us`, `global_quota` = C / 100 * period, at
-  least 1000 us (the kernel's minimum). libvirt puts it on the domain's own cgroup, which
-  holds every thread `cpu.time` counts, so cap and usage are the same quantity. A cap reads
-  back as quota / period * 100, rounded (at least 1).
+  least 1000 us (the kernel's minimum; `period_us` is at least 100000, so 1 % is 1000 us).
+  libvirt puts it on the domain's own cgroup, which holds every thread `cpu.time` counts,
+  so cap and usage are the same quantity. A cap reads back as quota / period * 100, rounded
+  (at least 1).
 * `vcpu`: `vcpu_period` = `period_us`, `vcpu_quota` = C / 100 * period / n for a domain of
-  n vCPUs (at least 1000 us), on each vCPU's cgroup. The domain then gets at most C % of
-  one CPU in vCPU time, but only when its vCPUs are equally busy (one busy vCPU of n gets
-  C / n), and its emulator threads are not capped. For hosts whose libvirt lacks
-  `global_quota` (older than 1.3.3). A cap reads back as n * quota / period * 100.
+  n vCPUs (at least 1000 us: a cap below n % at 100000 us is in force as n %, and reads
+  back as the cap written while the quota is viresad's last write), on each vCPU's cgroup.
+  The domain then gets at most C % of one CPU in vCPU time, but only when its vCPUs are
+  equally busy (one busy vCPU of n gets C / n), and its emulator threads are not capped.
+  For hosts whose libvirt lacks `global_quota` (older than 1.3.3). A cap reads back as n *
+  quota / period * 100.
 
 viresad writes only the knob of its mode; what an operator set on the others (say a
 `vcpu_quota` in global mode) stays in force under viresad's cap. `read_caps` reports that
@@ -142,9 +145,10 @@ class LibvirtConfig:
     )
     period_us: int = setting(
         100_000,
-        "CFS period written with a quota (global_period or vcpu_period).",
+        "CFS period written with a quota (global_period or vcpu_period); at least 100 ms, so "
+        "that a 1 % cap is the kernel's smallest quota (1 ms).",
         unit="us",
-        minimum=1000,
+        minimum=100_000,
         maximum=1_000_000,
         restart=True,
     )
@@ -317,6 +321,7 @@ class _Instance:  # mutable bookkeeping of one running domain instance, not a sn
     vcpus: int
     cpu_ns: int | None = None
     read_at: float | None = None
+    written: tuple[int, int] | None = None  # (quota, cap) of viresad's last set_cap
 
 
 class LibvirtBackend:
@@ -627,6 +632,10 @@ class LibvirtBackend:
                 f"domain {inst.ref.name!r} has no {self._quota_key}/{self._period_key} "
                 f"(libvirt gives: {', '.join(sorted(params)) or 'nothing'})",
             )
+        if inst.written is not None and (quota, period) == (inst.written[0], self.config.period_us):
+            # viresad's own write: a cap under the kernel's 1 ms floor (vcpu mode, below n %)
+            # is in force a little higher; read back as written, not as a change to undo.
+            return inst.written[1]
         return _quota_pct(quota, period, inst.vcpus if self.config.cap_mode == "vcpu" else 1)
 
     def _write_cap(self, domain: DomainRef, cap_pct: int, operation: str) -> None:
@@ -657,7 +666,9 @@ class LibvirtBackend:
             params = {self._period_key: period, self._quota_key: quota}
             dom = self._domain(inst, operation)
             flags = self._lv.VIR_DOMAIN_AFFECT_LIVE
+            inst.written = None  # unknown until the write succeeds
             self._call(operation, lambda: dom.setSchedulerParametersFlags(params, flags))
+            inst.written = (quota, cap_pct) if cap_pct else None
 
 
 def _by_uuid(conn: Any, uuid: str) -> tuple[Any, int | None]:
