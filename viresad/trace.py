@@ -14,7 +14,9 @@ import csv
 import gzip
 import io
 import math
+import os
 import re
+import stat
 import zlib
 from dataclasses import dataclass
 from pathlib import Path
@@ -45,18 +47,57 @@ MAX_USAGE_PCT = 100.0 * 4096 * 1.1  # 4096 vCPUs (Xen's most), with the samples'
 _DECIMAL = re.compile(r"[+-]?(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][+-]?[0-9]+)?")
 
 
-def _open(path: Path) -> io.TextIOBase:
+_KINDS = {
+    stat.S_IFIFO: "a FIFO",
+    stat.S_IFCHR: "a character device",
+    stat.S_IFBLK: "a block device",
+    stat.S_IFSOCK: "a socket",
+    stat.S_IFDIR: "a directory",
+}
+
+
+def _check_regular(st: os.stat_result, where: str) -> None:
+    if not stat.S_ISREG(st.st_mode):
+        kind = _KINDS.get(stat.S_IFMT(st.st_mode), "not a file")
+        raise TraceError(f"{where}: is {kind}, not a regular file")
+
+
+def _open(path: Path, where: str) -> io.TextIOBase:
+    """A regular file only, as the config loader: a FIFO is refused from its stat (opening
+    one blocks until a writer comes) and the non-blocking open is checked again."""
+    _check_regular(os.stat(path), where)
+    fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | os.O_NOCTTY | os.O_CLOEXEC)
+    try:
+        _check_regular(os.fstat(fd), where)
+        raw = os.fdopen(fd, "rb")
+    except BaseException:
+        os.close(fd)
+        raise
     # utf-8-sig: a BOM (spreadsheets write one) is not part of the first column's name
     if path.suffix == ".gz":
-        return io.TextIOWrapper(gzip.open(path, "rb"), encoding="utf-8-sig", newline="")
-    return open(path, encoding="utf-8-sig", newline="")
+        return io.TextIOWrapper(_GzipOwning(raw), encoding="utf-8-sig", newline="")
+    return io.TextIOWrapper(raw, encoding="utf-8-sig", newline="")
+
+
+class _GzipOwning(gzip.GzipFile):
+    """A GzipFile that closes the file it reads (GzipFile leaves a given fileobj open)."""
+
+    def __init__(self, raw: io.BufferedReader) -> None:
+        super().__init__(fileobj=raw, mode="rb")
+        self._raw = raw
+
+    def close(self) -> None:
+        try:
+            super().close()
+        finally:
+            self._raw.close()
 
 
 def read_trace(path: str | Path) -> Trace:
     path = Path(path)
     where = str(path)
     try:
-        fh = _open(path)
+        fh = _open(path, where)
     except OSError as exc:
         raise TraceError(f"{where}: cannot open: {exc.strerror or exc}") from exc
     times: list[float] = []

@@ -138,6 +138,26 @@ def test_a_run_that_overflows_is_refused_not_written(tmp_path, capsys, monkeypat
     assert not out.exists()
 
 
+@pytest.mark.parametrize("name", ["t.csv", "t.csv.gz"])
+def test_a_fifo_or_a_directory_as_trace_is_refused_without_blocking(tmp_path, capsys, name):
+    fifo = tmp_path / name
+    os.mkfifo(fifo)
+    codes: list[int] = []
+    worker = threading.Thread(target=lambda: codes.append(main(["replay", str(fifo)])))
+    worker.start()
+    worker.join(30)
+    if worker.is_alive():  # blocked in open(): a writer ends it, the test fails
+        with open(fifo, "w"):
+            pass
+        worker.join(30)
+        pytest.fail("opening a FIFO as a trace blocked")
+    assert codes == [2]
+    [line] = capsys.readouterr().err.strip().splitlines()
+    assert str(fifo) in line and "is a FIFO, not a regular file" in line
+    with pytest.raises(TraceError, match="is a directory, not a regular file"):
+        read_trace(tmp_path)
+
+
 def test_gzip_trace_and_missing_file(tmp_path):
     gz = tmp_path / "t.csv.gz"
     gz.write_bytes(gzip.compress(TRACE.read_bytes()))
