@@ -63,6 +63,10 @@ def make_backend(config: Config) -> tuple[Backend, Clock]:
 # (the backend's close, the metrics server's shutdown) is waited for at most its own bound.
 STOP_BUDGET_S = 2.0
 EXIT_WRITES_S = 1.4
+# Without a state file, what on_exit leaves undone cannot be finished later (no next start
+# nor `viresad restore` knows of it): it writes on, each call bounded by the tool's timeout,
+# up to this long. systemd's unit always has a state directory, so the 2-s stop holds there.
+EXIT_WRITES_NO_STATE_S = 30.0
 JOIN_S = 0.25  # the control thread, normally asleep; a tool call in flight is not waited for
 CLOSE_S = 0.25
 SERVER_S = 0.6  # socketserver's shutdown waits for its poll interval (0.5 s)
@@ -148,7 +152,8 @@ def run_daemon(config: Config, config_path: str) -> int:
             shutdown.start()
         worker.join(JOIN_S)
         try:
-            loop.on_exit(deadline=start_s + EXIT_WRITES_S)
+            writes_s = EXIT_WRITES_S if loop.keeps_state else EXIT_WRITES_NO_STATE_S
+            loop.on_exit(deadline=start_s + writes_s)
         except Exception:  # the state keeps what was not done
             log.exception("on_exit failed")
     finally:

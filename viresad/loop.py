@@ -197,6 +197,12 @@ class ControlLoop:
                 deadline += missed * period
                 ticks += missed
 
+    @property
+    def keeps_state(self) -> bool:
+        """Whether the caps found before viresad's writes are kept in a state file (else in
+        memory only, lost with the process)."""
+        return self._caps.state.path is not None
+
     def on_exit(self, deadline: float | None = None) -> ExitResult | None:
         """Apply on_exit until `deadline`: leave the caps, restore those found before
         viresad first wrote them (the state file), or uncap. Called from the main thread
