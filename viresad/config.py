@@ -299,7 +299,7 @@ def _key_text(path: Path_) -> str:
     """A key path as printed in a problem: dotted, one line (odd characters escaped)."""
     if not path:
         return "(top level)"
-    key = ".".join(path)
+    key = ".".join(k if len(k) <= 80 else k[:77] + "..." for k in path)  # a 5,000-char key
     return key if key.isprintable() else ascii(key)[1:-1]
 
 
@@ -549,16 +549,18 @@ def build(data: Any, source: str, marks: dict[Path_, tuple[int, int]] | None = N
                 chk.err((*p, "domains"), "a MIMO group needs at least 2 domains")
             for d in members:
                 if d in member_of:
-                    chk.err((*p, "domains"), f"{d!r} is already in group {member_of[d]!r}")
+                    chk.err(
+                        (*p, "domains"), f"{_short(d)} is already in group {_short(member_of[d])}"
+                    )
                 member_of[d] = gname
                 if d in domains:
                     chk.err(
                         (*p, "domains"),
-                        f"{d!r} has its own entry under domains:; "
+                        f"{_short(d)} has its own entry under domains:; "
                         "set a grouped domain's parameters on its group",
                     )
                 if d in exclude:
-                    chk.err((*p, "domains"), f"{d!r} is excluded")
+                    chk.err((*p, "domains"), f"{_short(d)} is excluded")
             own = {k: v for k, v in sec.items() if k != "domains"}
             params = _filter_params(chk, own, p, controller, grouped=True)
             groups.append(GroupSpec(gname, tuple(members), params))
@@ -569,11 +571,11 @@ def build(data: Any, source: str, marks: dict[Path_, tuple[int, int]] | None = N
         vals = chk.declared(MetricsConfig, sec, ("metrics",))
         listen = vals.get("listen")
         if listen and not _valid_listen(listen):
-            chk.err(("metrics", "listen"), f'must be HOST:PORT or "", got {listen!r}')
+            chk.err(("metrics", "listen"), f'must be HOST:PORT or "", got {_short(listen)}')
         out["metrics"] = MetricsConfig(**vals)
 
     if out.get("state_file") and not os.path.isabs(out["state_file"]):
-        chk.err(("state_file",), f'must be an absolute path or "", got {out["state_file"]!r}')
+        chk.err(("state_file",), f'must be an absolute path or "", got {_short(out["state_file"])}')
         del out["state_file"]
     config = Config(**{k: v for k, v in out.items() if v is not None})
     validate = backends.get(config.backend).validate

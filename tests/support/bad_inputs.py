@@ -96,6 +96,13 @@ INVALID = [
     ("min_cap_change: 1" + "0" * 4000 + "\n", ["min_cap_change", "an integer of 4001 digits"]),
     ("log_level: " + "x" * 5000 + "\n", ["1:1", "log_level", "must be one of", "xxx..."]),
     ("exclude: [" + "x" * 5000 + ", " + "x" * 5000 + "]\n", ["exclude.1", "listed twice"]),
+    ("metrics:\n  listen: " + "x" * 5000 + "\n", ["metrics.listen", "HOST:PORT"]),
+    ("state_file: " + "x" * 5000 + "\n", ["state_file", "absolute path"]),
+    ("? " + "x" * 5000 + "\n: 1\n", ["1:3", "xxx...: unknown key"]),  # explicit: YAML allows it
+    (
+        "exclude: [" + "x" * 5000 + "]\ngroups:\n  g: {domains: [" + "x" * 5000 + ", b]}\n",
+        ["excluded"],
+    ),
     ("metrics:\n  listen: 'localhost:99999999999'\n", ["metrics.listen", "HOST:PORT"]),
     ("metrics:\n  listen: 'localhost:\u00b2'\n", ["metrics.listen", "HOST:PORT"]),
     ("metrics:\n  listen: 9717\n", ["metrics.listen", "must be a string"]),

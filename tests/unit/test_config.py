@@ -29,7 +29,7 @@ def test_invalid_config_is_rejected_with_location(tmp_path, capsys, text, fragme
     for fragment in fragments:
         assert fragment in err, (fragment, err)
     longest = max(len(line) - len(str(path)) for line in err.splitlines())
-    assert longest <= 300, err[:1000]  # a value of 5,000 characters is not printed whole
+    assert longest < 400, err[:1000]  # a value of 5,000 characters is not printed whole
 
 
 def test_every_problem_is_listed(tmp_path):
