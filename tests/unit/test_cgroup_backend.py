@@ -271,24 +271,32 @@ def test_caps_in_kernel_formats(tree: Tree) -> None:
 
 
 def test_period_written_first_when_it_differs(tree: Tree) -> None:
-    backend, _ = make(tree, *DOMS, period_us=50_000)
+    backend, _ = make(tree, *DOMS, period_us=200_000)
     backend.start()
     r = refs(backend)
     backend.set_cap(r["web"], 33)
     if tree.version == 2:
-        assert tree.quota_file("machine.slice/web") == "16500 50000"
+        assert tree.quota_file("machine.slice/web") == "66000 200000"
     else:
-        assert (tree.cpu / "machine.slice/web/cpu.cfs_period_us").read_text() == "50000"
-        assert tree.quota_file("machine.slice/web") == "16500"
+        assert (tree.cpu / "machine.slice/web/cpu.cfs_period_us").read_text() == "200000"
+        assert tree.quota_file("machine.slice/web") == "66000"
     backend.remove_cap(r["web"])
-    assert tree.quota_file("machine.slice/web") == ("max 50000" if tree.version == 2 else "-1")
+    assert tree.quota_file("machine.slice/web") == ("max 200000" if tree.version == 2 else "-1")
 
 
-def test_small_cap_raised_to_kernel_minimum_quota(tree: Tree) -> None:
-    backend, _ = make(tree, *DOMS, period_us=20_000)
+def test_the_smallest_cap_is_the_kernels_smallest_quota_and_reads_back(tree: Tree) -> None:
+    backend, _ = make(tree, *DOMS, period_us=100_000)  # the smallest period allowed
     backend.start()
-    backend.set_cap(refs(backend)["web"], 1)  # 200 us < 1 ms
+    web = refs(backend)["web"]
+    backend.set_cap(web, 1)
     assert tree.quota_file("machine.slice/web").split()[0] == "1000"
+    assert backend.read_caps()[web] == 1  # as written: no read-back mismatch
+
+
+def test_a_period_below_100_ms_is_refused() -> None:
+    # Below it a small cap would be under the kernel's 1000-us quota floor and written higher.
+    with pytest.raises(ValueError, match=r"period_us"):
+        CgroupBackend(CgroupConfig(period_us=50_000))
 
 
 def test_read_caps_rounding_and_formats(tree: Tree, tmp_path: Path) -> None:

@@ -96,7 +96,7 @@ def test_values_and_overrides(tmp_path):
         ("cgroup:\n  domains: {web: /abs}\n", "below the root"),
         ("cgroup:\n  domains: {web: a/../..}\n", "below the root"),
         ("cgroup:\n  domains: {web: a/b, db: a/b/}\n", "already another domain's"),
-        ("cgroup:\n  period_us: 10\n", "period_us: must be an integer in [1000, "),
+        ("cgroup:\n  period_us: 10\n", "period_us: must be an integer in [100000, "),
         ("cgroup:\n  root: sys/fs\n", "absolute path"),
     ],
 )

@@ -104,9 +104,10 @@ class CgroupConfig:
     )
     period_us: int = setting(
         100_000,
-        "CFS period written with a quota (the kernel's range).",
+        "CFS period written with a quota; at least 100000, so that a 1 % cap is the kernel's "
+        "smallest quota (1000 us) and every cap is written as asked.",
         unit="us",
-        minimum=1000,
+        minimum=100_000,
         maximum=1_000_000,
         restart=True,
     )
