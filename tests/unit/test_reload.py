@@ -111,7 +111,9 @@ def test_a_reload_takes_every_other_key() -> None:
 
 def test_a_reload_changing_the_cgroup_section_warns_and_keeps_it(caplog) -> None:
     running = build({"cgroup": {"domains": {"web": "machine.slice/web"}}}, "running")
-    new = build({"cgroup": {"domains": {"web": "machine.slice/other"}, "period_us": 200_000}}, "new")
+    new = build(
+        {"cgroup": {"domains": {"web": "machine.slice/other"}, "period_us": 200_000}}, "new"
+    )
     fake = running.section("fake")
     clock = ManualClock()
     loop = ControlLoop(running, FakeBackend(fake, clock), clock, Metrics(process=False))
