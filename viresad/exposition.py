@@ -44,7 +44,11 @@ BACKLOG = 1024  # connections the kernel queues meanwhile (capped by net.core.so
 REQUEST_TIMEOUT_S = 5.0  # to receive the whole request head
 WRITE_TIMEOUT_S = 10.0  # to take the whole response (Prometheus' default scrape_timeout)
 MAX_AGE_S = 1.0  # a page older than this is rendered anew for the next scrape
-RENDER_WAIT_S = 2.0  # a scrape waits this long for a new page, then takes the last one
+# A scrape waits this long for a new page, then takes the last one. A render takes
+# milliseconds, but seconds on a slow Dom0 (Xen under QEMU TCG): there a 2-s wait served a
+# page one control step old, whose caps were no longer the hypervisor's. Below Prometheus'
+# default scrape_timeout (10 s).
+RENDER_WAIT_S = 8.0
 MAX_HEAD_BYTES = 8192  # a request head longer than this is refused (431)
 GZIP_LEVEL = 6  # 1,000 domains: 357 kB -> 22 kB in 1.3 ms (level 9: 3.9 ms, same size)
 LINGER_S = 2.0  # after the response, for the client to close its side
