@@ -163,6 +163,7 @@ class CapWriter:
         self.hands_off: set[str] = set()  # respect_manual_caps: someone else's cap wins
         self.stop = threading.Event()  # set by the loop's caller; ends a long write phase
         self._lock = threading.Lock()  # _closing and _inflight, between the loop and on_exit
+        self._idle = threading.Condition(self._lock)  # notified when a write leaves _inflight
         self._closing = False
         self._inflight: set[DomainRef] = set()
         self.readback_every_s = READBACK_EVERY_S
@@ -421,6 +422,7 @@ class CapWriter:
                 )
                 with self._lock:
                     self._inflight.discard(info.ref)
+                    self._idle.notify_all()
                 return False
             if config.dry_run:
                 self.metrics.cap_writes.labels("dry_run").inc()
@@ -447,6 +449,7 @@ class CapWriter:
             finally:
                 with self._lock:
                     self._inflight.discard(info.ref)
+                    self._idle.notify_all()
             self.metrics.cap_writes.labels("ok").inc()
             self.in_force[info.ref] = cap
             self.confirmed.discard(info.ref)
@@ -465,20 +468,32 @@ class CapWriter:
         what is done leaves the state file, what is not stays for the next start or
         `viresad restore`. No control write starts after this is called."""
         with self._lock:
-            self._closing = True
+            self._closing = True  # no control write starts from now on
             busy = set(self._inflight)
         mode = config.on_exit
         if mode == "leave" or config.dry_run:
             return None
         entries = {r: e for r, e in self.state.entries().items() if r in current}
-        for ref in busy & set(entries):  # a control write still running: it is not ours to race
+        busy &= set(entries)
+        targets = exit_targets(mode, [e for r, e in entries.items() if r not in busy])
+        first = apply_targets(self.backend, mode, targets, deadline, workers, self.in_force)
+        # A control write still running (a slow xl) is not raced: it is waited for, then its
+        # domain is given back like the others (left alone, it would keep viresad's cap).
+        with self._lock:
+            timeout = None if deadline is None else max(0.0, deadline - time.monotonic())
+            self._idle.wait_for(lambda: not (self._inflight & busy), timeout)
+            still = busy & self._inflight
+        for ref in sorted(still):
             log.warning(
                 "on_exit %s: %s: a cap write is still running, left in the state", mode, ref.name
             )
-        targets = exit_targets(mode, [e for r, e in entries.items() if r not in busy])
-        result = apply_targets(self.backend, mode, targets, deadline, workers, self.in_force)
+        late = exit_targets(mode, [entries[r] for r in sorted(busy - still)])
+        then = apply_targets(self.backend, mode, late, deadline, workers, self.in_force)
         result = ExitResult(
-            mode, result.done, result.failed, (*result.left, *sorted(busy & set(entries)))
+            mode,
+            (*first.done, *then.done),
+            {**first.failed, **then.failed},
+            (*first.left, *then.left, *sorted(still)),
         )
         # Done, and the domains viresad does not hold a cap of: nothing left to give back.
         self.state.drop((*result.done, *(r for r, e in entries.items() if not e.written)))

@@ -326,6 +326,33 @@ def test_a_stop_racing_the_control_step_keeps_the_operators_original(tmp_path):
     assert store_at(path).entries() == {}  # and no entry recording 50 as the original
 
 
+def test_on_exit_waits_for_a_control_write_in_flight_then_gives_its_domain_back():
+    """SIGTERM while a slow xl writes a control cap (seen on Xen under QEMU TCG): on_exit
+    waits for that write, then restores the domain like the others, instead of leaving it
+    at viresad's cap."""
+    cfg = build({"on_exit": "restore"}, "t")
+    w, be, r = writer(web=90)
+    info = [DomainInfo(r["web"], 1)]
+    w.apply(cfg, info, [50.0], [P])
+    gate, writing = threading.Event(), threading.Event()
+    set_cap = be.set_cap
+
+    def slow_set_cap(ref, cap):
+        writing.set()
+        gate.wait(10)
+        set_cap(ref, cap)
+
+    be.set_cap = slow_set_cap
+    control = threading.Thread(target=w.apply, args=(cfg, info, [40.0], [P]))
+    control.start()
+    assert writing.wait(10)
+    threading.Timer(0.2, gate.set).start()  # the write ends while on_exit waits
+    result = w.on_exit(cfg, {r["web"]}, time.monotonic() + 10)
+    control.join(10)
+    assert result is not None and result.done == (r["web"],) and result.left == ()
+    assert be.caps[r["web"]] == 90
+
+
 def test_a_domain_created_since_the_last_read_back_has_its_cap_read_before_the_first_write():
     w, be, r = writer(web=70)
     new = be.add("new", 9, 0.0, cap=40)  # `xl create` with cap=40 in its config, mid-interval
