@@ -82,15 +82,21 @@ def wait_for_log(h: rx.Host, text: str, timeout: float = 120) -> None:
 
 
 def consistent_snapshot(h: rx.Host) -> tuple[dict[str, int], dict[str, int]]:
-    """(caps from /metrics in percent, caps from xl) taken with no write in between."""
-    for _ in range(5):
+    """(caps from /metrics in percent, caps from xl) taken with no write in between.
+
+    The same page before and after the xl listing is not enough on this slow Dom0: a
+    control step writes its caps seconds before it publishes them, so a listing inside
+    that window shows caps the page does not have yet. A snapshot is taken when the two
+    agree; after 10 tries, the last one (the test then shows the difference)."""
+    for _ in range(10):
         m1 = rx.parse_metrics(h.metrics(), "viresad_domain_cap_cpus")
         xl = h.caps()
         m2 = rx.parse_metrics(h.metrics(), "viresad_domain_cap_cpus")
-        if m1 == m2:
-            return {n: round(v * 100) for n, v in m1.items()}, xl
+        page = {n: round(v * 100) for n, v in m2.items()}
+        if m1 == m2 and all(xl.get(n) == cap for n, cap in page.items()):
+            return page, xl
         time.sleep(1)
-    return {n: round(v * 100) for n, v in m2.items()}, xl
+    return page, xl
 
 
 def window(rows: list[dict], t0: float, t1: float) -> list[dict]:
