@@ -2,21 +2,27 @@
 
 A workload is a client schedule: `base_clients`, plus `step_clients` while the model time
 t (seconds, t mod `period_s`) is in one of `step_windows_s`, repeating every `period_s`;
-each client thinks `think_s` on average between requests. The paper's: 700 clients,
-+500 during samples 10-25 and 30-45 of 5 s ([50, 125) and [150, 225) s), 250 s, the
-TPC-W think time of 7 s on average.
+and a think model, how long a client waits between a response and its next request:
 
-WL1's exponential think time (mean 7 s over hundreds of clients) makes the aggregate
-smooth. The paper only says WL2 uses "a custom think time" from the RUBiS workload files;
-its SISO mean response times are 3-4x WL1's at the same client counts, i.e. burstier load.
-WL2 is therefore WL1's schedule times a mean-one lognormal factor, exp(s Z - s^2/2) with
-s = `burstiness_sigma` = 0.4 (about 40 % per second, 18 % over a 5-s interval); who draws
-the Z (per sample on the simulated host, per second of think times on the testbed) is the
-user's business.
+* `exponential` (WL1): TPC-W's think time, min(Exp(`think_s`), `think_max_s`) = min(Exp(7 s),
+  70 s), as RUBiS's client draws it with its TPC-W think time on.
+* `transition` (WL2): the paper's "custom think time which is included in the default RUBiS
+  workload files": the per-state "Transition waiting time" column of the RUBiS transition
+  table (viresad/lab/testbed/browse_only_transitions.txt, milliseconds), deterministic per
+  page, 0 after a Back or End-of-Session transition. `think_s` is then the mean wait per
+  request of the table's walk, 3.95 s: measured by viresad.lab.plant.transition_mean_think_s
+  and pinned by tests/unit/test_workloads.py (the daemon core must not import viresad.lab,
+  so the figure is a constant here, checked against the table there).
 
-Users: the fake backend (`demand: {model: wl1|wl2}`), the lab (viresad.lab.experiment, the
-testbed's client schedule) and benchmarks/realxen_wl1.py. This module is part of the daemon
-core's world: it imports nothing from viresad, and nothing from the lab.
+The paper's schedule: 700 clients, +500 during samples 10-25 and 30-45 of 5 s ([50, 125)
+and [150, 225) s), 250 s. WL2's shorter mean think time makes it the heavier workload (the
+paper's WL2 completes more requests than WL1, at 3.5x the mean RT).
+
+Users: the fake backend (`demand: {model: wl1|wl2}`, open loop: a WL2 client issues
+WL1.think_s / WL2.think_s times a WL1 client's requests), the lab (viresad.lab.plant, the
+closed-loop simulated host; the testbed's client) and benchmarks/realxen_wl1.py. This
+module is part of the daemon core's world: it imports nothing from viresad, and nothing
+from the lab.
 """
 
 from __future__ import annotations
@@ -25,7 +31,9 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-__all__ = ["WL1", "WL2", "WORKLOADS", "Workload"]
+__all__ = ["THINK_MODELS", "WL1", "WL2", "WORKLOADS", "Workload"]
+
+THINK_MODELS = ("exponential", "transition")
 
 
 @dataclass(frozen=True)
@@ -35,8 +43,17 @@ class Workload:
     step_clients: int  # added during the step windows
     step_windows_s: tuple[tuple[float, float], ...]  # [lo, hi) within a period, seconds
     period_s: float  # the paper's experiment length; the schedule repeats
-    think_s: float  # mean think time of one client
-    burstiness_sigma: float = 0.0  # log-std of the multiplicative burstiness; 0 = none
+    think_s: float  # mean think time of one client, per request
+    think_model: str = "exponential"  # one of THINK_MODELS (module docstring)
+    think_max_s: float = 70.0  # truncation of the exponential think time (TPC-W)
+    # Log-std of a multiplicative lognormal burstiness; 0 = none. No workload of the paper
+    # has any (WL2 was once defined by it); kept for the testbed's rate factor until that
+    # code no longer reads it.
+    burstiness_sigma: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.think_model not in THINK_MODELS:
+            raise ValueError(f"think_model must be one of {THINK_MODELS}, got {self.think_model!r}")
 
     def in_step(self, t_s: np.ndarray) -> np.ndarray:
         """True where model time t (seconds) is in a step window."""
@@ -77,6 +94,7 @@ WL1 = Workload(
     period_s=250.0,
     think_s=7.0,
 )
-WL2 = replace(WL1, name="wl2", burstiness_sigma=0.4)
+# think_s: the transition table's mean wait per request (module docstring)
+WL2 = replace(WL1, name="wl2", think_model="transition", think_s=3.95)
 
 WORKLOADS: dict[str, Workload] = {w.name: w for w in (WL1, WL2)}
