@@ -38,6 +38,8 @@ controller:
   throttle_threshold: 0.5     # adaptive, cgroup backend: throttled share of CFS periods => saturated
   saturation_growth: 1.5      # adaptive: a saturated domain's next cap >= growth x cap in force
   max_drop: 0.5               # adaptive: a cap falls by at most this share of itself per interval
+  equations: printed          # the filters' equations as printed in the paper, or as in the authors' code
+  process_noise: window       # W(k) from the last `window` usage differences, or fixed: W = w0 at every interval
 
 # Per-guest overrides, by xl domain name.
 domains: {}

@@ -23,6 +23,12 @@ GROUP_DEFAULT_THETA = 0.1
 ADAPTIVE_IN_GROUP = (
     "adaptive is per domain (SISO) only; give a MIMO group one of the paper's filters"
 )
+# equations: the paper's printed filter equations, or the authors' code (filters/hinf.py,
+# mcckf.py); process_noise: W(k) from the sliding window, or W0 held fixed (filters/noise.py)
+EQUATIONS = ("printed", "code")
+PROCESS_NOISE = ("window", "fixed")
+# filters whose authors' MIMO code form is not known (filters/mcckf.py): refused in a group
+NO_MIMO_CODE_FORM = ("mcckf",)
 
 _SHARE: dict[str, Any] = {"minimum": 0.0, "maximum": 1.0, "min_open": True}
 # Upper bounds: far above any host, low enough that nothing later overflows a float or an
@@ -140,6 +146,16 @@ class FilterParams:
     max_drop: float = setting(
         0.5, "adaptive: a cap falls by at most this share of itself per interval", **_SHARE
     )
+    equations: str = setting(
+        "printed",
+        "the filters' equations as printed in the paper, or as in the authors' code",
+        choices=EQUATIONS,
+    )
+    process_noise: str = setting(
+        "window",
+        "W(k) from the last `window` usage differences, or fixed: W = w0 at every interval",
+        choices=PROCESS_NOISE,
+    )
 
     @property
     def predicting(self) -> str:
@@ -160,9 +176,15 @@ class FilterParams:
         def valid(*names: str) -> bool:
             return not bad.intersection(names)
 
-        if self.predicting == "hinf" and valid("theta", "v") and self.theta >= 1.0 / self.v:
-            # Condition (condition): I - theta P + P/V > 0 for every P needs theta < 1/V.
-            out.append(("theta", f"must be < 1/v = {1.0 / self.v:g} for hinf, got {self.theta!r}"))
+        if self.predicting == "hinf" and valid("theta", "v", "equations"):
+            # Condition (condition): I - theta P + P/V > 0 for every P needs theta < 1/V;
+            # the code's bracket 1 - theta + P/V needs theta < 1.
+            if self.equations == "code":
+                limit, text = 1.0, "1 for hinf with equations: code"
+            else:
+                limit, text = 1.0 / self.v, f"1/v = {1.0 / self.v:g} for hinf"
+            if self.theta >= limit:
+                out.append(("theta", f"must be < {text}, got {self.theta!r}"))
         if valid("a_min", "a_max") and self.a_min > self.a_max:
             out.append(("a_min", f"must be <= a_max ({self.a_max:g}), got {self.a_min:g}"))
         if valid("x0", "a_max") and self.x0 is not None and self.x0 > self.a_max:
@@ -171,6 +193,14 @@ class FilterParams:
             out.append(("c_min", f"must be <= c_max ({self.c_max:g}), got {self.c_min:g}"))
         if grouped and self.filter == ADAPTIVE:
             out.append(("filter", ADAPTIVE_IN_GROUP))
+        if grouped and self.equations == "code" and self.filter in NO_MIMO_CODE_FORM:
+            out.append(
+                (
+                    "equations",
+                    f"code has no MIMO form for {self.filter} (the authors' MIMO code is "
+                    "not known); use printed in a group",
+                )
+            )
         return out
 
 

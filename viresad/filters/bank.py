@@ -9,6 +9,8 @@ One call per control interval follows Algorithm 1 for every domain at once:
 Before the first interval: x = x0, P = P0, x(1|0) = x0, P(1|0) = P0 + W0, a(1) from x0.
 Domains with `filter: adaptive` run their predictor through the same steps, with the
 saturation, censoring, V estimate, headroom and move limits of adaptive.py around them.
+`equations: code` runs a filter module's `*_gain_code` in step 2 (gain_function), and
+`process_noise: fixed` holds W(k) = W0 in step 1.
 
 NaN-proof per domain: a domain whose usage is not finite is not stepped (it keeps its
 state and allocation), and a SISO domain whose new state or allocation is not finite (a
@@ -18,6 +20,7 @@ float overflow) starts over and reports NaN as its allocation, which the cap pat
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Protocol
@@ -27,8 +30,30 @@ import numpy as np
 from viresad import filters
 from viresad.allocation import allocate
 from viresad.filters import adaptive as ad
-from viresad.filters.noise import mimo_process_noise, siso_process_noise
-from viresad.params import ADAPTIVE, FilterParams, GroupSpec
+from viresad.filters.noise import mimo_process_noise, siso_w
+from viresad.params import ADAPTIVE, EQUATIONS, FilterParams, GroupSpec
+
+GainFunction = Callable[..., tuple[np.ndarray, np.ndarray]]
+
+
+@functools.cache
+def gain_function(name: str, equations: str, form: str) -> GainFunction:
+    """Filter `name`'s update phase, `form` "siso" or "mimo", in `equations` (EQUATIONS).
+
+    `equations: code` takes the module's `<form>_gain_code` where it has one; a module without
+    it has the same equations in both (kalman, last); `<form>_gain_code = None` means the
+    authors' code form is not known (refused, as FilterParams.problems does for a group).
+    """
+    module = filters.get(name)
+    printed = getattr(module, f"{form}_gain")
+    if equations == EQUATIONS[0]:
+        return printed
+    if equations != "code":
+        raise ValueError(f"unknown equations {equations!r}: one of {', '.join(EQUATIONS)}")
+    code = getattr(module, f"{form}_gain_code", printed)
+    if code is None:
+        raise ValueError(f"{name} has no {form.upper()} form for equations: code")
+    return code
 
 
 @dataclass(frozen=True)
@@ -52,27 +77,35 @@ def siso_update(
     v: np.ndarray,
     theta: np.ndarray,
     sigma: np.ndarray,
+    equations_index: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Update phase for a bank of SISO filters; returns (x(k|k), P(k|k), K(k)), unclamped.
 
-    `filter_index` is each domain's filter as an index into PAPER_FILTERS; domains are grouped
-    by filter, and each group goes through that filter's `siso_gain`.
+    `filter_index` is each domain's filter as an index into PAPER_FILTERS, `equations_index`
+    its equations as an index into EQUATIONS (None: all printed); domains are grouped by the
+    pair, and each group goes through that pair's gain_function.
     """
     innovation = y - x_prior
-    first = filter_index[0] if len(filter_index) else 0
-    if np.all(filter_index == first):  # one filter on the whole host (the usual case)
-        gain, p_post = filters.get(filters.PAPER_FILTERS[first]).siso_gain(
-            p_prior, p_post_old, innovation, v, theta, sigma
-        )
+    n_filters = len(filters.PAPER_FILTERS)
+    form = filter_index if equations_index is None else filter_index + n_filters * equations_index
+    first = form[0] if len(form) else 0
+    if np.all(form == first):  # one filter on the whole host (the usual case)
+        gain, p_post = _siso_gain(int(first))(p_prior, p_post_old, innovation, v, theta, sigma)
         return x_prior + gain * innovation, p_post, gain
     gain = np.empty_like(x_prior)
     p_post = np.empty_like(p_prior)
-    for index in np.unique(filter_index):
-        m = filter_index == index
-        gain[m], p_post[m] = filters.get(filters.PAPER_FILTERS[index]).siso_gain(
+    for index in np.unique(form):
+        m = form == index
+        gain[m], p_post[m] = _siso_gain(int(index))(
             p_prior[m], p_post_old[m], innovation[m], v[m], theta[m], sigma[m]
         )
     return x_prior + gain * innovation, p_post, gain
+
+
+def _siso_gain(form: int) -> GainFunction:
+    """The SISO gain of filter_index + len(PAPER_FILTERS) * equations_index."""
+    equations, name = divmod(form, len(filters.PAPER_FILTERS))
+    return gain_function(filters.PAPER_FILTERS[name], EQUATIONS[equations], "siso")
 
 
 class SisoBank:
@@ -108,6 +141,8 @@ class SisoBank:
     def _alloc_arrays(self, cap: int) -> None:
         f = lambda: np.zeros(cap)  # noqa: E731
         self.filter_index = np.zeros(cap, dtype=np.int8)  # into filters.PAPER_FILTERS
+        self.equations_index = np.zeros(cap, dtype=np.int8)  # into params.EQUATIONS
+        self.fixed_w = np.zeros(cap, dtype=bool)  # process_noise: fixed
         self.window = np.full(cap, 2, dtype=np.int64)
         self.z_len = np.full(cap, 2, dtype=np.int64)  # differences kept: window, or v_window
         self.clamp = np.zeros(cap, dtype=bool)
@@ -160,6 +195,8 @@ class SisoBank:
         if need_cap != self.capacity or need_t != self._tmax or need_e != self._emax:
             self._grow(need_cap, need_t, need_e)
         self.filter_index[slot] = filters.PAPER_FILTERS.index(params.predicting)
+        self.equations_index[slot] = EQUATIONS.index(params.equations)
+        self.fixed_w[slot] = params.process_noise == "fixed"
         self.window[slot] = params.window
         self.z_len[slot] = z_len
         self.clamp[slot] = params.clamp_state
@@ -227,12 +264,20 @@ class SisoBank:
 
         # 1. noise: z(k) joins the history; W(k) by eq. (variance), W0 until T z's exist
         z_hist, count = self._push_difference(s, y_seen)
-        w = np.where(count >= window, siso_process_noise(z_hist, window), p["w0"])
+        w = siso_w(z_hist, count, window, p["w0"], self.fixed_w[s])
         v = adapt.noise_variance(p["v"], z_hist, count)  # adaptive.py step 3
 
         # 2. update (a censored measurement teaches nothing), then the model's range of x
         x, p_post, gain = siso_update(
-            self.filter_index[s], x_prior, p_prior, p_post_old, y_seen, v, p["theta"], p["sigma"]
+            self.filter_index[s],
+            x_prior,
+            p_prior,
+            p_post_old,
+            y_seen,
+            v,
+            p["theta"],
+            p["sigma"],
+            self.equations_index[s],
         )
         x, p_post, gain = adapt.censored(x, p_post, gain, p_prior)
         x = np.where(self.clamp[s], np.clip(x, 0.0, p["a_max"]), x)
@@ -329,7 +374,7 @@ class MimoGroup:
             raise ValueError("a MIMO group needs at least one domain")
         self.params = params
         self.n = n
-        self.filter = filters.get(params.filter)
+        self.mimo_gain = gain_function(params.filter, params.equations, "mimo")
         self.reset()
 
     def reset(self) -> None:
@@ -343,8 +388,9 @@ class MimoGroup:
         self.alloc = np.full(n, allocate(x0, 0.0, p.c, p.a_min, p.a_max, False))
 
     def process_noise(self) -> np.ndarray:
-        """W(k) by eq. (covariance) over the last T difference vectors, W0 until T exist."""
-        if len(self.z_hist) >= self.params.window:
+        """W(k) by eq. (covariance) over the last T difference vectors, W0 until T exist
+        (and at every interval with process_noise: fixed)."""
+        if self.params.process_noise == "window" and len(self.z_hist) >= self.params.window:
             return mimo_process_noise(np.asarray(self.z_hist))
         return self.params.w0 * np.eye(self.n)
 
@@ -362,7 +408,7 @@ class MimoGroup:
 
         # 2. update; P is symmetrised against rounding drift; then the model's range of x
         e = y - self.x_prior
-        k, p_post = self.filter.mimo_gain(self.p_prior, self.p_post, e, p.v, p.theta, p.sigma)
+        k, p_post = self.mimo_gain(self.p_prior, self.p_post, e, p.v, p.theta, p.sigma)
         p_post = 0.5 * (p_post + p_post.T)
         x = self.x_prior + k @ e
         if p.clamp_state:

@@ -1,7 +1,9 @@
 """Kalman filter, the baseline the paper extends (Kalyvianaki et al.), with A = C = I.
 
 Its equations are not printed in the paper: they are MCC-KF's with L = 1, and H-infinity's with
-theta = 0 (tests/unit/test_properties.py checks both limits).
+theta = 0 (tests/unit/test_properties.py checks both limits). `equations: printed` and `code`
+are the same filter: the authors' SISO code (kalman_siso, in their units a = x / c) is these
+equations, so the module has no `*_gain_code` and the bank uses siso_gain / mimo_gain for both.
 """
 
 from __future__ import annotations

@@ -5,6 +5,9 @@ so the first differences z(k) = y(k) - y(k-1) measure w. Units are percent of on
 in %^2 (docs/paper-notes.md). The paper is inconsistent between the two forms: the SISO
 eq. (variance) divides the window's variance by T once more, the MIMO eq. (covariance) does not.
 Each is kept as printed.
+
+`process_noise: fixed` holds W(k) = W0 at every interval instead (the authors' code used a fixed
+Q, and their recorded runs' constant gains follow from it: docs/paper-notes.md).
 """
 
 from __future__ import annotations
@@ -27,6 +30,18 @@ def siso_process_noise(z_newest_first: np.ndarray, window: np.ndarray) -> np.nda
     mean_sq = np.einsum("ij,ij->i", z, z) / t
     # eq. (variance), with its extra 1/T
     return np.maximum(mean_sq - mean * mean, 0.0) / t
+
+
+def siso_w(
+    z_newest_first: np.ndarray,
+    count: np.ndarray,
+    window: np.ndarray,
+    w0: np.ndarray,
+    fixed: np.ndarray,
+) -> np.ndarray:
+    """W(k) per domain: eq. (variance) once `window` differences exist, W0 before; W0 at every
+    interval where `fixed` (process_noise: fixed)."""
+    return np.where((count >= window) & ~fixed, siso_process_noise(z_newest_first, window), w0)
 
 
 def mimo_process_noise(z_window: np.ndarray) -> np.ndarray:

@@ -1,6 +1,7 @@
 """One domain, plain Python, line by line as Algorithm 1: the executable specification.
 
 `filter: adaptive` follows the five steps in adaptive.py's docstring around its predictor.
+`equations: code` and `process_noise: fixed` as in hinf.py, mcckf.py and noise.py.
 
 Not used by the daemon. Tests check the vectorised bank against it, and the benchmark
 measures the bank's speed-up over a loop of these.
@@ -58,7 +59,7 @@ class ScalarFilter:
         if self.y_prev is not None:
             self.z.append(y - self.y_prev)
             self.z = self.z[-max(p.window, p.v_window if adaptive else 0) :]
-        if len(self.z) >= p.window:
+        if len(self.z) >= p.window and p.process_noise == "window":
             t = p.window
             zw = self.z[-t:]
             mean = sum(zw) / t
@@ -76,17 +77,21 @@ class ScalarFilter:
                 v = max(p.v, min(v, HINF_V_SHARE / p.theta))
         # 2. update
         kind = p.predicting
+        code = p.equations == "code"
         if sat:  # censored: nothing learnt
             k, big_p = 0.0, pp
         elif kind == "kalman":
             k = pp / (pp + v)
             big_p = (1 - k) * pp
         elif kind == "hinf":
-            d = 1 - p.theta * pp + pp / v
+            # printed: 1 - theta P- + P-/V; the authors' code: 1 - theta + P-/V
+            d = 1 - p.theta * (1.0 if code else pp) + pp / v
             k = pp / (v * d)
             big_p = pp / d
         elif kind == "mcckf":
-            big_l = math.exp(-((y - self.x_prior) ** 2 / v) / (2 * p.sigma**2))
+            # printed: the kernel at the residual; the authors' code: sigma = |e|, L = e^-1/2
+            e2 = (y - self.x_prior) ** 2 / v
+            big_l = math.exp(-0.5) if code else math.exp(-e2 / (2 * p.sigma**2))
             k = big_l * pp / (v + big_l * pp)
             big_p = (1 - k) ** 2 * pp + k * k * v
         else:  # last
