@@ -10,13 +10,13 @@ import math
 
 import numpy as np
 import pytest
-from support.paths import shared_path
+from support.paths import REPO, shared_path
 
 from viresad import filters
 from viresad.cli import main
 from viresad.config import ConfigError, load
 from viresad.filters.bank import MimoGroup, SisoBank, gain_function
-from viresad.filters.reference import ScalarFilter
+from viresad.filters.reference import ScalarFilter, gain_table
 from viresad.params import EQUATIONS, NO_MIMO_CODE_FORM, FilterParams, group_params
 
 CONTROLLED = shared_path() / "data" / "viresa-rubis" / "controlled"
@@ -209,3 +209,8 @@ def test_defaults_are_printed_and_window(tmp_path, capsys):
     capsys.readouterr()
     assert outs[0] == outs[1]
     assert outs[0] != outs[2]
+
+
+def test_paper_notes_gain_table_is_generated():
+    notes = (REPO / "docs" / "paper-notes.md").read_text()
+    assert gain_table() in notes, "regenerate it: python -m viresad.filters.reference"

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 import statistics
+from dataclasses import replace
 
 from viresad.filters.adaptive import HINF_V_SHARE, MAD_TO_SIGMA, MIN_ERRORS
 from viresad.params import ADAPTIVE, FilterParams
@@ -124,3 +125,36 @@ class ScalarFilter:
         self.allocation, self.c, self.saturated = a, c, sat
         self.y_prev = y
         return self.x_prior, a
+
+
+def steady_state_gain(params: FilterParams, w: float, steps: int = 2000) -> float:
+    """K at the fixed point of `params`' filter with W(k) = w at every interval (the
+    process_noise: fixed recursion), fed its own estimate (innovation 0, so MCC-KF's printed
+    kernel is L = 1)."""
+    f = ScalarFilter(replace(params, w0=w, process_noise="fixed"))
+    for _ in range(steps):
+        f.step(f.x_prior)
+    return f.gain
+
+
+# W of the table: the authors' fixed W = c^2 Q = 2.56, and the 10th, 50th and 90th percentiles
+# of eq. (variance)'s W (T = 5) over ../shared/data/viresa-rubis/uncapped-*.csv
+GAIN_TABLE_W = (("2.56 (authors' fixed)", 2.56), ("1.2 (p10)", 1.2), ("4.5 (p50)", 4.5))
+GAIN_TABLE_W += (("19 (p90)", 19.0),)
+
+
+def gain_table() -> str:
+    """docs/paper-notes.md's table of steady-state gains per filter x equations x W, with the
+    paper's V = 1, theta = 0.7, sigma = 100 (`python -m viresad.filters.reference`)."""
+    head = "| filter | equations | " + " | ".join(f"W = {label}" for label, _ in GAIN_TABLE_W)
+    lines = [head + " |", "|---|---|" + "---:|" * len(GAIN_TABLE_W)]
+    for name in ("kalman", "hinf", "mcckf"):
+        for equations in ("printed", "code"):
+            p = FilterParams(filter=name, equations=equations, v=1.0, theta=0.7, sigma=100.0)
+            gains = " | ".join(f"{steady_state_gain(p, w):.4f}" for _, w in GAIN_TABLE_W)
+            lines.append(f"| {name} | {equations} | {gains} |")
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    print(gain_table())
