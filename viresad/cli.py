@@ -87,6 +87,17 @@ def _parser() -> argparse.ArgumentParser:
         help="take the controller: parameters from this daemon config",
     )
     ex.add_argument("--out", metavar="DIR", help="write per-controller CSV, JSON and PNG here")
+    # H13b: the paper's MIMO half and parameter studies (logic in viresad/lab/experiment.py)
+    ex.add_argument("--mimo", action="store_true", help="web+db as one MIMO group (theta 0.1)")
+    ex.add_argument(
+        "--sweep",
+        metavar="NAME=A:B:STEP|V1,V2",
+        help="a parameter study (theta, sigma, window, c), e.g. theta=0.1:0.9:0.2",
+    )
+    ex.add_argument("--clients", type=int, metavar="N", help="with --static-clients: N clients")
+    ex.add_argument(
+        "--static-clients", action="store_true", help="a constant client count (--clients)"
+    )
     _add_param_flags(ex, "the controller: parameters", skip=("filter",))  # --filters chooses
 
     for mode, what in (
@@ -236,7 +247,7 @@ def _run_replay(args: argparse.Namespace) -> int:
 def _run_experiment(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from viresad.lab import experiment, results
+    from viresad.lab import experiment
 
     controllers = [f.strip() for f in args.filters.split(",") if f.strip()]
     unknown = [c for c in controllers if c not in experiment.CONTROLLERS]
@@ -258,17 +269,28 @@ def _run_experiment(args: argparse.Namespace) -> int:
             raise UsageError(f"--backend cgroup: {reason}")
         runner = run_testbed_controller
     params = _experiment_params(args, controllers)
-    tables = {}
-    for ctl in controllers:
-        runs, summaries = [], []
-        for k in range(args.repeat):
-            rows, summary = runner(ctl, args.workload, args.seed + k, params)
-            runs.append(rows)
-            summaries.append(summary)
-        tables[ctl] = summaries
-        if args.out:
-            results.write_outputs(Path(args.out), ctl, runs, summaries)
-    print(results.format_table(args.workload, tables, args.backend))
+    if args.static_clients != (args.clients is not None) or (args.clients or 1) < 1:
+        raise UsageError("--static-clients and --clients N >= 1 go together")
+    if args.backend == "cgroup" and (args.mimo or args.sweep or args.clients):
+        raise UsageError("--mimo, --sweep and --clients run on the simulated host only")
+    if args.mimo:
+        for ctl in controllers:
+            if experiment.uses_group(ctl, True):
+                grouped = group_params(replace(params, filter=ctl), {})
+                _refuse_problems(f"MIMO {ctl}", grouped, _overrides(args), grouped=True)
+    seeds = [args.seed + k for k in range(args.repeat)]
+    out = Path(args.out) if args.out else None
+    try:
+        sweep = experiment.parse_sweep(args.sweep) if args.sweep else None
+    except ValueError as err:
+        raise UsageError(str(err)) from None
+    kw = {"mimo": args.mimo, "static_clients": args.clients, "out": out}
+    if sweep:
+        text = experiment.run_sweep(*sweep, controllers, args.workload, seeds, params, **kw)
+    else:
+        args_ = (runner, controllers, args.workload, seeds, params)
+        text = experiment.run_table(*args_, backend=args.backend, **kw)
+    print(text)
     return 0
 
 

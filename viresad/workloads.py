@@ -34,6 +34,7 @@ import numpy as np
 __all__ = ["THINK_MODELS", "WL1", "WL2", "WORKLOADS", "Workload"]
 
 THINK_MODELS = ("exponential", "transition")
+TPCW_THINK_S = 7.0  # TPC-W's mean think time, WL1's: the reference client of request_rate_factor
 
 
 @dataclass(frozen=True)
@@ -80,6 +81,11 @@ class Workload:
         """Fraction of a period spent in the step windows (for time averages)."""
         return sum(hi - lo for lo, hi in self.step_windows_s) / self.period_s
 
+    @property
+    def request_rate_factor(self) -> float:
+        """Requests a client issues per TPC-W client's (an open-loop demand scales with it)."""
+        return TPCW_THINK_S / self.think_s
+
     def burst_factor(self, z: np.ndarray) -> np.ndarray:
         """Mean-one lognormal factors of standard normals z (all ones without burstiness)."""
         s = self.burstiness_sigma
@@ -92,7 +98,7 @@ WL1 = Workload(
     step_clients=500,
     step_windows_s=((50.0, 125.0), (150.0, 225.0)),  # samples 10-25 and 30-45 of 5 s
     period_s=250.0,
-    think_s=7.0,
+    think_s=TPCW_THINK_S,
 )
 # think_s: the transition table's mean wait per request (module docstring)
 WL2 = replace(WL1, name="wl2", think_model="transition", think_s=3.95)

@@ -19,7 +19,7 @@ from viresad.backends.fake import (
     response_time_s,
 )
 from viresad.clock import ManualClock
-from viresad.workloads import WL1
+from viresad.workloads import WL1, WL2
 
 
 def dom(name: str, model: str = "constant", noise: float = 0.0, **kw) -> FakeDomainConfig:
@@ -226,16 +226,18 @@ def test_wl1_schedule_levels():
     ]
 
 
-def test_wl2_same_schedule_burstier():
-    backend, clock = make(dom("wl1", "wl1", noise=2.0), dom("wl2", "wl2", noise=2.0))
+def test_wl2_same_schedule_more_requests_per_client():
+    # WL2's clients think 3.95 s on average (the RUBiS transition table), WL1's 7 s
+    backend, clock = make(dom("wl1", "wl1", noise=2.0), dom("wl2", "wl2", noise=2.0, vcpus=2))
     frames = run(backend, clock, 500)
     mids = np.array([f.time_s - 0.5 for f in frames])
     base = (mids % 250 < 50) | ((mids % 250 >= 125) & (mids % 250 < 150)) | (mids % 250 >= 225)
     w1, w2 = np.array(series(frames, "wl1")), np.array(series(frames, "wl2"))
+    factor = 7.0 / WL2.think_s
     assert w1[base].mean() == pytest.approx(35.0, abs=1.0)
-    assert w2[base].mean() == pytest.approx(35.0, abs=3.0)
-    assert w2[~base].mean() == pytest.approx(60.0, abs=4.0)
-    assert np.std(w2[base]) > 3 * np.std(w1[base])
+    assert w2[base].mean() == pytest.approx(35.0 * factor, abs=1.0)
+    assert w2[~base].mean() == pytest.approx(60.0 * factor, abs=1.0)
+    assert np.std(w2[base]) == pytest.approx(np.std(w1[base]), rel=0.3)  # no burstiness
 
 
 def test_sine_and_step_models():

@@ -24,10 +24,12 @@ created or rebooted domain joins the running schedule):
 * `wl1`, `wl2` (the workloads of viresad/workloads.py, by name): the workload's client
   schedule with this domain's counts: `clients`, plus `step_clients` during the step
   windows (the paper's: samples 10-25 and 30-45 of 5 s, t mod 250 s in [50, 125) or
-  [150, 225)); demand = clients * `pct_per_client`. WL1 is smooth: the schedule plus the
-  additive noise below. A bursty workload (WL2, s = `burstiness_sigma` = 0.4) multiplies it
-  by an independent mean-one lognormal factor per sample, exp(s Z - s^2/2) (about 40 %
-  per-second burstiness, 18 % over a 5-s interval; why: viresad/workloads.py).
+  [150, 225)); demand = clients * `pct_per_client` * the workload's `request_rate_factor`
+  (7 s / its mean think time: a WL2 client, 3.95 s, issues 1.77x the requests of a WL1
+  one; `pct_per_client` is a WL1 client's). The aggregate of hundreds of clients is smooth:
+  the schedule plus the additive noise below (a workload with `burstiness_sigma` > 0 would
+  multiply it by a mean-one lognormal factor per sample; no workload of the paper has one).
+  The closed-loop host of `viresad experiment` is viresad.lab.plant, not this model.
 
 Then Gaussian noise of std `noise_pct` is added per sample, and demand is clipped to
 [0, 100 * vcpus]. Randomness is counter-based: the normals of domain D for samples
@@ -205,7 +207,7 @@ class DemandConfig:
     )
     pct_per_client: float = setting(
         0.05,
-        "wl1/wl2: CPU demand of one client.",
+        "wl1/wl2: CPU demand of one WL1 client (WL2's ask 7 s / 3.95 s times as much).",
         unit=_PCT,
         minimum=0,
         maximum=100,
@@ -402,7 +404,9 @@ class _DemandTable:
                 mean = p["pct"]
             elif model in WORKLOADS:
                 p.update(base=col("clients"), step=col("step_clients"), ppc=col("pct_per_client"))
-                mean = (p["base"] + WORKLOADS[model].step_fraction * p["step"]) * p["ppc"]
+                wl = WORKLOADS[model]
+                mean = (p["base"] + wl.step_fraction * p["step"]) * p["ppc"]
+                mean = mean * wl.request_rate_factor
             else:  # trace
                 p, mean = self._trace_params(dem, load_trace)
             self.mean_pct[idx] = mean
@@ -479,7 +483,7 @@ class _DemandTable:
                 out[:, idx] = p["pct"] + p["amp"] * np.sin(2.0 * math.pi * tt / p["period"])
             elif model in WORKLOADS:
                 wl = WORKLOADS[model]
-                level = wl.clients(tt, p["base"], p["step"]) * p["ppc"]
+                level = wl.clients(tt, p["base"], p["step"]) * p["ppc"] * wl.request_rate_factor
                 if wl.burstiness_sigma:
                     level = level * wl.burst_factor(z[1][:, idx])
                 out[:, idx] = level

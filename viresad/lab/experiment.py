@@ -1,61 +1,56 @@
 """`viresad experiment`: the paper's closed-loop comparison, on the simulated host.
 
-Two tiers (web, db) of one application follow the same client schedule (a workload of
-viresad.workloads: WL1 or WL2). Each controller runs the real ControlLoop on the fake
-backend under a virtual clock, so a run takes well under a second and the same seed gives
-the same table. The metrics are the paper's (viresad.lab.results, docs/paper-notes.md):
-the application's RT per 5-s window = web tier RT + db tier RT, from the fake backend's
-plant; CR = completed requests of the closed-loop clients (each completes one request per
-think time + RT; the workload's mean think time).
+Two tiers (web, db) of one application serve closed-loop clients following a workload of
+viresad.workloads (WL1 or WL2): viresad.lab.plant, whose clients think, then wait for their
+request's response, so a slow tier lowers the request rate. Each controller runs the real
+ControlLoop on that plant under a virtual clock, so a run takes a fraction of a second and
+the same seed gives the same table. Rows and metrics are the paper's (viresad.lab.results):
+per 5-s window the completed requests and their mean RT, the tiers' usage and allocation.
 
-Controllers: the paper's filters (kalman, hinf, mcckf), `last` (last usage / c),
-`static` (no control: allocation fixed at a_max) and `oracle` (the coming interval's true
-demand / c: perfect prediction, the bound of this approach).
+Controllers: the paper's filters (kalman, hinf, mcckf), `last` (last usage / c), `adaptive`
+(viresad's), `static` (no control: allocation fixed at a_max) and `oracle` (the coming
+interval's demand on uncapped tiers, with the same random draws, / c: perfect prediction,
+the bound of this approach). `mimo=True` estimates web and db jointly as one MIMO group
+(eq. (covariance), theta = 0.1 unless set: viresad.params.group_params).
 """
 
 from __future__ import annotations
 
+import csv
+import itertools
+import math
 import threading
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 
 from viresad.allocation import allocate
-from viresad.backends.fake import DemandConfig, FakeBackend, FakeConfig, FakeDomainConfig
 from viresad.clock import ManualClock
 from viresad.config import Config
 from viresad.filters.bank import BankStep
-from viresad.lab.results import INTERVAL_S, TIERS, Summary, summarize, tier_columns
+from viresad.lab.plant import PlantBackend, PlantConfig
+from viresad.lab.results import (
+    INTERVAL_S,
+    SLO_S,
+    TIERS,
+    Summary,
+    format_table,
+    plot_curves,
+    plot_summary,
+    summarize,
+    tier_columns,
+    write_outputs,
+)
 from viresad.loop import ControlLoop
 from viresad.metrics import Metrics, Snapshot
-from viresad.params import FILTERS, FilterParams
+from viresad.params import ADAPTIVE, FILTERS, FilterParams, GroupSpec, group_params
 from viresad.workloads import WORKLOADS
 
 CONTROLLERS = (*FILTERS, "static", "oracle")
-# Per tier: CPU demand of one client (% of one CPU; 1,200 clients load the web tier to
-# ~66 % and the db tier to ~30 %: the web tier is the bottleneck, as in the paper) and the
-# service time of one request on an idle tier (the fake backend's queue RT model).
-TIER_LOAD = {"web": (0.055, 0.04), "db": (0.025, 0.02)}
-
-
-def simulated_host(workload: str, seed: int) -> FakeConfig:
-    wl = WORKLOADS[workload]
-    base = DemandConfig(model=wl.name, clients=wl.base_clients, step_clients=wl.step_clients)
-    return FakeConfig(
-        speedup=1.0,
-        seed=seed,
-        domains=tuple(
-            FakeDomainConfig(
-                name,
-                vcpus=1,
-                demand=replace(base, pct_per_client=TIER_LOAD[name][0]),
-                noise_pct=2.0,
-                service_time_s=TIER_LOAD[name][1],
-            )
-            for name in TIERS
-        ),
-    )
+MIMO_GROUP = "app"
+SATURATED_SHARE = 0.97  # an interval whose usage reaches this share of its cap is saturated
 
 
 def controller_params(controller: str, params: FilterParams) -> FilterParams:
@@ -65,11 +60,18 @@ def controller_params(controller: str, params: FilterParams) -> FilterParams:
     return replace(p, a_min=p.a_max) if controller == "static" else p
 
 
-class OracleEstimator:
-    """Allocates the coming interval's true demand / c: no predictor can do better."""
+def uses_group(controller: str, mimo: bool) -> bool:
+    """MIMO applies to the paper's filters (and last); static and oracle are the same
+    either way, adaptive is per domain only."""
+    return mimo and controller in FILTERS and controller != ADAPTIVE
 
-    def __init__(self, backend: FakeBackend, config: Config, clock: ManualClock) -> None:
-        self._backend, self._config, self._clock = backend, config, clock
+
+class OracleEstimator:
+    """Allocates the coming interval's demand on uncapped tiers / c: no predictor can do
+    better (the plant simulates that interval ahead with the draws it will use)."""
+
+    def __init__(self, plant: PlantBackend, config: Config) -> None:
+        self._plant, self._config = plant, config
 
     def step(
         self,
@@ -77,10 +79,17 @@ class OracleEstimator:
         usage: np.ndarray,
         cap: np.ndarray | None = None,
         throttled: np.ndarray | None = None,
+        usage_max: np.ndarray | None = None,
+        usage_std: np.ndarray | None = None,
     ) -> BankStep:
-        now = self._clock.now()
-        end = now + self._config.interval
-        nxt = np.array([self._backend.true_demand_pct(n, now, end) for n in names])
+        ahead = dict(
+            zip(
+                (t.name for t in self._plant.tiers),
+                self._plant.uncapped_usage_pct(round(self._config.interval)),
+                strict=True,
+            )
+        )
+        nxt = np.array([ahead[n] for n in names])
         p = self._config.controller
         alloc = allocate(nxt, usage, p.c, p.a_min, p.a_max, p.floor_at_usage)
         n = len(names)
@@ -100,40 +109,233 @@ class OracleEstimator:
 
 
 def run_controller(
-    controller: str, workload: str, seed: int, params: FilterParams
+    controller: str,
+    workload: str,
+    seed: int,
+    params: FilterParams,
+    *,
+    mimo: bool = False,
+    static_clients: int | None = None,
+    intervals: int | None = None,
+    host: PlantConfig | None = None,
 ) -> tuple[list[dict[str, float]], Summary]:
-    """One closed-loop run of the workload's period; returns per-interval rows
-    (viresad.lab.results) and the paper's summary figures."""
+    """One closed-loop run (the workload's period unless `intervals`); returns per-interval
+    rows (viresad.lab.results) and the paper's summary figures. `host`: another plant
+    calibration (its workload, seed and clients are this call's)."""
     if controller not in CONTROLLERS:
         raise ValueError(f"unknown controller {controller!r}")
     wl = WORKLOADS[workload]
-    fake = simulated_host(workload, seed)
     p = controller_params(controller, params)
-    config = Config(
-        backend="fake",
-        sections={"fake": fake},
-        controller=p,
-        sample_period=1.0,
-        interval=INTERVAL_S,
-    )
+    groups: tuple[GroupSpec, ...] = ()
+    if uses_group(controller, mimo):
+        groups = (GroupSpec(MIMO_GROUP, TIERS, group_params(p, {})),)
+    config = Config(controller=p, groups=groups, sample_period=1.0, interval=INTERVAL_S)
     clock = ManualClock()
-    backend = FakeBackend(fake, clock, sample_period_s=config.sample_period)
+    plant_config = replace(
+        host or PlantConfig(), workload=workload, seed=seed, static_clients=static_clients
+    )
+    plant = PlantBackend(plant_config, clock)
     estimator = None
     if controller == "oracle":
-        estimator = lambda cfg: OracleEstimator(backend, cfg, clock)  # noqa: E731
-    loop = ControlLoop(config, backend, clock, Metrics(process=False), estimator=estimator)
+        estimator = lambda cfg: OracleEstimator(plant, cfg)  # noqa: E731
+    loop = ControlLoop(config, plant, clock, Metrics(process=False), estimator=estimator)
     loop.start()
     snaps: list[Snapshot] = []
-    loop.run(threading.Event(), snaps.append, max_intervals=int(wl.period_s / INTERVAL_S))
-    backend.close()
+    n_intervals = intervals or int(wl.period_s / INTERVAL_S)
+    loop.run(threading.Event(), snaps.append, max_intervals=n_intervals)
+    plant.close()
+    by_end = {round(s.t_s): s for s in plant.record}
     rows = []
     for snap, tiers in zip(snaps, tier_columns(snaps, p.a_max), strict=True):
-        t1 = snap.time_s
-        clients = float(np.mean(wl.clients(np.arange(t1 - INTERVAL_S, t1) + 0.5)))
-        row: dict[str, float] = {"interval": snap.interval, "time_s": t1, "clients": clients}
+        t1 = round(snap.time_s)
+        secs = [by_end[t] for t in range(t1 - round(INTERVAL_S) + 1, t1 + 1) if t in by_end]
+        done = sum(s.completed for s in secs)
+        row: dict[str, float] = {
+            "interval": snap.interval,
+            "time_s": snap.time_s - plant.record[0].t_s + 1.0,
+            "clients": float(np.mean([s.clients for s in secs])),
+        }
         row.update(tiers)
-        mrt = sum(tiers[f"{n}_mrt_s"] for n in TIERS)
-        row["mrt_s"] = mrt
-        row["completed_requests"] = clients * INTERVAL_S / (wl.think_s + mrt)
+        row["mrt_s"] = sum(s.completed * s.rt_s for s in secs) / done if done else float("nan")
+        row["completed_requests"] = done
+        row["saturated"] = float(
+            any(
+                tiers[f"{n}_usage_pct"] >= SATURATED_SHARE * tiers[f"{n}_allocation_pct"]
+                for n in TIERS
+            )
+        )
         rows.append(row)
     return rows, summarize(controller, rows)
+
+
+def knee_clients(
+    seed: int = 1,
+    clients: Sequence[int] = tuple(range(1000, 1801, 50)),
+    seconds: int = 300,
+    host: PlantConfig | None = None,
+) -> tuple[float, list[tuple[int, float]]]:
+    """Fig. 3: the request-weighted mRT of static client counts at 100 % allocation, and the
+    count where it crosses SLO_S (linear interpolation; nan if never)."""
+    curve = []
+    for n in clients:
+        config = replace(host or PlantConfig(), workload="wl1", seed=seed, static_clients=n)
+        plant = PlantBackend(config, ManualClock())
+        plant.start()
+        for _ in range(seconds):
+            plant.step_second()
+        rec = plant.record[60:]  # past the start-up
+        done = sum(s.completed for s in rec)
+        curve.append((n, sum(s.completed * s.rt_s for s in rec) / done))
+    for (n0, m0), (n1, m1) in itertools.pairwise(curve):
+        if m0 <= SLO_S < m1:
+            return n0 + (SLO_S - m0) / (m1 - m0) * (n1 - n0), curve
+    return float("nan"), curve
+
+
+# --- the command: tables, MIMO, parameter sweeps ---------------------------------------
+
+# Sweepable parameters and the paper's figure each reproduces (its study's defaults).
+SWEEPS = {
+    "theta": ("fig-theta", "hinf"),  # the theta/sigma figure, theta half (WL1)
+    "sigma": ("fig-sigma", "mcckf"),  # the theta/sigma figure, sigma half (WL1)
+    "window": ("fig5-window", "kalman"),  # Fig. 5 chose T from the usage's std; here mRT
+    "c": ("fig6-c", "kalman"),  # Fig. 6: mRT against c, 1,000 static clients
+}
+HOST_NAMES = {"fake": "simulated host", "cgroup": "testbed"}
+Runner = Callable[..., tuple[list[dict[str, float]], Summary]]
+
+
+def parse_sweep(text: str) -> tuple[str, tuple[float, ...]]:
+    """`NAME=START:STOP:STEP` (STOP included) or `NAME=V1,V2,...` -> (name, values)."""
+    name, sep, spec = text.partition("=")
+    name = name.strip()
+    if not sep or name not in SWEEPS:
+        raise ValueError(
+            f"--sweep {text!r}: want NAME=START:STOP:STEP or NAME=V1,V2, NAME one of "
+            f"{', '.join(SWEEPS)}"
+        )
+    try:
+        if ":" in spec:
+            start, stop, step = (float(x) for x in spec.split(":"))
+            if step <= 0 or stop < start:
+                raise ValueError
+            count = math.floor((stop - start) / step + 1e-9) + 1
+            values = tuple(round(start + i * step, 10) for i in range(count))
+        else:
+            values = tuple(float(x) for x in spec.split(",") if x.strip())
+    except ValueError:
+        raise ValueError(
+            f"--sweep {text!r}: values must be numbers, START:STOP:STEP with STEP > 0"
+        ) from None
+    if not values:
+        raise ValueError(f"--sweep {text!r}: no values")
+    if name == "window":
+        values = tuple(float(int(v)) for v in values)
+    return name, values
+
+
+def run_title(
+    workload: str, backend: str, seeds: Sequence[int], params: FilterParams, mimo: bool
+) -> str:
+    seed_text = f"seed {seeds[0]}" if len(seeds) == 1 else f"seeds {seeds[0]}-{seeds[-1]}"
+    return (
+        f"{workload.upper()}, {HOST_NAMES.get(backend, backend)}, {'MIMO' if mimo else 'SISO'}, "
+        f"{seed_text}, "
+        f"equations {params.equations}, process noise {params.process_noise}"
+    )
+
+
+def run_table(
+    runner: Runner,
+    controllers: Sequence[str],
+    workload: str,
+    seeds: Sequence[int],
+    params: FilterParams,
+    *,
+    backend: str = "fake",
+    mimo: bool = False,
+    static_clients: int | None = None,
+    out: Path | None = None,
+) -> str:
+    """The paper's table for the controllers (with --out: each one's CSV, JSON and plot,
+    and the Fig. 13-style summary)."""
+    kwargs: dict[str, object] = {}
+    if mimo:
+        kwargs["mimo"] = True
+    if static_clients is not None:
+        kwargs["static_clients"] = static_clients
+    title = run_title(workload, backend, seeds, params, mimo)
+    tables: dict[str, list[Summary]] = {}
+    for ctl in controllers:
+        runs, summaries = [], []
+        for seed in seeds:
+            rows, summary = runner(ctl, workload, seed, params, **kwargs)
+            runs.append(rows)
+            summaries.append(summary)
+        tables[ctl] = summaries
+        if out is not None:
+            write_outputs(out, ctl, runs, summaries, title=f"{ctl}: {title}")
+    if out is not None:
+        plot_summary(out / "fig13-summary.png", {"MIMO" if mimo else "SISO": tables}, title)
+    return format_table(workload, tables, backend) + f"\n({title})"
+
+
+def run_sweep(
+    name: str,
+    values: Sequence[float],
+    controllers: Sequence[str],
+    workload: str,
+    seeds: Sequence[int],
+    params: FilterParams,
+    *,
+    mimo: bool = False,
+    static_clients: int | None = None,
+    out: Path | None = None,
+) -> str:
+    """A parameter study on the simulated host: every controller at every value, average
+    mRT and SLO obedience (mean ± std over the seeds); with --out a CSV and the plot named
+    after the paper's figure (SWEEPS)."""
+    cast = int if name == "window" else float
+    curves: dict[str, list[tuple[float, list[float]]]] = {}
+    table = []
+    for ctl in controllers:
+        for value in values:
+            p = replace(params, **{name: cast(value)})
+            runs = [
+                run_controller(ctl, workload, s, p, mimo=mimo, static_clients=static_clients)[1]
+                for s in seeds
+            ]
+            mrt = [r.mean_mrt_s for r in runs]
+            slo = [r.slo_obedience for r in runs]
+            curves.setdefault(ctl, []).append((value, mrt))
+            web = float(np.mean([r.allocation_pct["web"] for r in runs]))
+            table.append((ctl, value, mrt, slo, web))
+    title = run_title(workload, "fake", seeds, params, mimo)
+    if static_clients is not None:
+        title += f", {static_clients} static clients"
+    lines = [
+        f"sweep of {name} ({title})",
+        f"{'controller':<10} {name:>8} {'avg mRT s':>15} {'SLO obed.':>11} {'web alloc %':>11}",
+    ]
+    for ctl, value, mrt, slo, web in table:
+        lines.append(
+            f"{ctl:<10} {value:>8g} {np.mean(mrt):>8.3f}±{np.std(mrt):<6.3f} "
+            f"{np.mean(slo):>5.2f}±{np.std(slo):<4.2f} {web:>11.1f}"
+        )
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+        figure = SWEEPS[name][0] + ("-mimo" if mimo else "")
+        with open(out / f"{figure}.csv", "w", newline="", encoding="utf-8") as fh:
+            w = csv.writer(fh)
+            w.writerow(["controller", name, "seed", "mean_mrt_s", "slo_obedience"])
+            for ctl, value, mrt, slo, _web in table:
+                for s, m, o in zip(seeds, mrt, slo, strict=True):
+                    w.writerow([ctl, value, s, m, o])
+        plot_curves(
+            out / f"{figure}.png",
+            name,
+            curves,
+            f"average mRT vs {name}: {title}",
+            logx=name == "sigma",
+        )
+    return "\n".join(lines)

@@ -5,13 +5,21 @@ Both lab hosts (the simulated host of `viresad.lab.experiment`, the real testbed
 `interval`, `time_s`, `clients`, per tier `TIER_usage_pct` (the interval's mean usage),
 `TIER_allocation_pct` (the cap in force during it: the one written after the previous
 interval, a_max first) and `TIER_mrt_s` (nan where not measured), then `mrt_s` (the
-application's mean response time in the window) and `completed_requests`.
+application's mean response time of the requests completed in the window) and
+`completed_requests`; the simulated host adds `saturated` (1 where a tier's usage reached
+its cap).
 
-The metrics are the paper's (docs/paper-notes.md): SLO obedience = fraction of windows with
-mRT < 0.5 s, average mRT = mean of the window means, CR = completed requests.
+The metrics are the paper's (section "Evaluation Metrics"; docs/paper-notes.md):
+- CR: completed requests over the run;
+- average usage per tier (the paper's "Average VM CPU usage"), with the allocation next to it;
+- SLO obedience: the requests completed in windows whose mRT <= 0.5 s over all completed
+  requests (request-weighted); `slo_windows`, the share of windows with mRT <= 0.5 s, is
+  an extra column;
+- average mRT: the mean of the windows' mRT over the run.
 
 Written per controller by `write_outputs`: CONTROLLER.csv (every row of every run, with
-its run index), CONTROLLER.json (the per-run summaries), CONTROLLER.png (the first run).
+its run index), CONTROLLER.json (the per-run summaries), CONTROLLER.png (every run: median
+and band, see `plot`); `plot_summary` draws the Fig. 13-style bars.
 """
 
 from __future__ import annotations
@@ -40,7 +48,9 @@ class Summary:
     usage_pct: dict[str, float]
     allocation_pct: dict[str, float]
     mean_mrt_s: float
-    slo_obedience: float
+    slo_obedience: float  # request-weighted, the paper's
+    slo_windows: float = float("nan")  # share of 5-s windows within the SLO
+    saturated_share: float = float("nan")  # share of intervals with a tier at its cap
 
 
 def tier_columns(snaps: Iterable[Snapshot], a_max: float) -> Iterator[dict[str, float]]:
@@ -60,15 +70,30 @@ def tier_columns(snaps: Iterable[Snapshot], a_max: float) -> Iterator[dict[str, 
         yield cols
 
 
+def slo_obedience(rows: list[dict[str, float]]) -> float:
+    """The paper's SLO obedience: requests completed in windows with mRT <= SLO_S over all
+    completed requests (nan when none completed)."""
+    done = np.array([r["completed_requests"] for r in rows], dtype=float)
+    mrt = np.array([r["mrt_s"] for r in rows], dtype=float)
+    total = float(np.nansum(done))
+    if total <= 0:
+        return math.nan
+    within = np.nan_to_num(mrt, nan=math.inf) <= SLO_S
+    return float(np.nansum(done[within]) / total)
+
+
 def summarize(controller: str, rows: list[dict[str, float]]) -> Summary:
-    mrt = np.array([r["mrt_s"] for r in rows])
+    mrt = np.array([r["mrt_s"] for r in rows], dtype=float)
+    sat = [r["saturated"] for r in rows if "saturated" in r]
     return Summary(
         controller=controller,
         completed_requests=float(sum(r["completed_requests"] for r in rows)),
         usage_pct={n: float(np.nanmean([r[f"{n}_usage_pct"] for r in rows])) for n in TIERS},
         allocation_pct={n: float(np.mean([r[f"{n}_allocation_pct"] for r in rows])) for n in TIERS},
         mean_mrt_s=float(np.nanmean(mrt)),
-        slo_obedience=float(np.mean(mrt < SLO_S)),
+        slo_obedience=slo_obedience(rows),
+        slo_windows=float(np.mean(np.nan_to_num(mrt, nan=math.inf) <= SLO_S)),
+        saturated_share=float(np.mean(sat)) if sat else math.nan,
     )
 
 
@@ -77,7 +102,7 @@ def format_table(workload: str, results: dict[str, list[Summary]], backend: str 
     header = ["controller", "CR"]
     for n in TIERS:
         header += [f"{n} use %", f"{n} alloc %"]
-    header += ["avg mRT s", "SLO obed."]
+    header += ["avg mRT s", "SLO obed.", "SLO windows"]
     table = [header]
     for ctl, runs in results.items():
 
@@ -91,6 +116,7 @@ def format_table(workload: str, results: dict[str, list[Summary]], backend: str 
             row.append(cell([r.allocation_pct[n] for r in runs], ".1f"))
         row.append(cell([r.mean_mrt_s for r in runs], ".3f"))
         row.append(cell([r.slo_obedience for r in runs], ".2f"))
+        row.append(cell([r.slo_windows for r in runs], ".2f"))
         table.append(row)
     widths = [max(len(r[i]) for r in table) for i in range(len(header))]
     lines = [f"workload {workload} on {HOSTS[backend]}"]
@@ -103,7 +129,11 @@ def format_table(workload: str, results: dict[str, list[Summary]], backend: str 
 
 
 def write_outputs(
-    out: Path, controller: str, runs: list[list[dict[str, float]]], summaries: list[Summary]
+    out: Path,
+    controller: str,
+    runs: list[list[dict[str, float]]],
+    summaries: list[Summary],
+    title: str = "",
 ) -> None:
     out.mkdir(parents=True, exist_ok=True)
     with open(out / f"{controller}.csv", "w", newline="", encoding="utf-8") as fh:
@@ -115,31 +145,151 @@ def write_outputs(
     (out / f"{controller}.json").write_text(
         json.dumps([asdict(s) for s in summaries], indent=2) + "\n", encoding="utf-8"
     )
-    plot(out / f"{controller}.png", controller, runs[0])
+    plot(out / f"{controller}.png", controller, runs, title)
 
 
-def plot(path: Path, controller: str, rows: list[dict[str, float]]) -> bool:
-    """Usage and allocation per tier, and mRT with the SLO line, like the paper's figures.
-    Needs the optional `plot` extra (matplotlib); returns False without it."""
+def _pyplot():
     try:
         import matplotlib
 
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
     except ImportError:
+        return None
+    return plt
+
+
+def _shade_steps(ax, t: np.ndarray, clients: np.ndarray) -> None:
+    """Shade the intervals with more clients than the run's fewest (the +500 phases)."""
+    if not np.isfinite(clients).any():
+        return
+    high = clients > np.nanmin(clients) + 1.0
+    for k in np.flatnonzero(high):
+        ax.axvspan(t[k] - 0.5, t[k] + 0.5, color="0.9", lw=0, zorder=0)
+
+
+def _column(runs: list[list[dict[str, float]]], key: str) -> np.ndarray:
+    n = min(len(r) for r in runs)
+    return np.array([[row[key] for row in rows[:n]] for rows in runs], dtype=float)
+
+
+def plot(path: Path, controller: str, runs: list[list[dict[str, float]]], title: str = "") -> bool:
+    """Usage and allocation per tier, and mRT (log axis, the 0.5-s SLO line), like the
+    paper's Figs. 7-12: every run drawn as the median and its min-max band; the +500-client
+    phases shaded; saturated intervals (a tier at its cap) marked. Needs the optional
+    `plot` extra (matplotlib); returns False without it."""
+    plt = _pyplot()
+    if plt is None:
         return False
-    t = [r["interval"] for r in rows]
-    fig, axes = plt.subplots(1, len(TIERS) + 1, figsize=(5 * (len(TIERS) + 1), 3.6))
+    t = _column(runs, "interval")[0]
+    clients = _column(runs, "clients")[0]
+    fig, axes = plt.subplots(1, len(TIERS) + 1, figsize=(6 * (len(TIERS) + 1), 4.2))
     for ax, n in zip(axes, TIERS, strict=False):
-        ax.plot(t, [r[f"{n}_usage_pct"] for r in rows], label="usage")
-        ax.step(t, [r[f"{n}_allocation_pct"] for r in rows], where="mid", label="allocation")
-        ax.set(title=f"{controller}: {n} tier", xlabel="sample (5 s)", ylabel="CPU %")
-        ax.legend()
+        _shade_steps(ax, t, clients)
+        for key, label, color in (("usage", "usage", "C0"), ("allocation", "allocation", "C1")):
+            v = _column(runs, f"{n}_{key}_pct")
+            ax.plot(t, np.median(v, axis=0), color=color, label=f"{label} (median)")
+            if len(runs) > 1:
+                ax.fill_between(t, v.min(axis=0), v.max(axis=0), color=color, alpha=0.25, lw=0)
+        ax.set(title=f"{controller}: {n} tier", xlabel="sample (5 s)", ylabel="CPU % of one CPU")
+        ax.set_ylim(0, 105)
     ax = axes[-1]
-    ax.plot(t, [r["mrt_s"] for r in rows], label="mRT")
-    ax.axhline(SLO_S, color="red", linestyle="--", label="SLO 0.5 s")
-    ax.set(title=f"{controller}: mean response time", xlabel="sample (5 s)", ylabel="s")
-    ax.legend()
+    _shade_steps(ax, t, clients)
+    mrt = np.clip(_column(runs, "mrt_s"), 1e-3, None)
+    ax.plot(t, np.median(mrt, axis=0), color="C2", label="mRT (median)")
+    if len(runs) > 1:
+        ax.fill_between(t, mrt.min(axis=0), mrt.max(axis=0), color="C2", alpha=0.25, lw=0)
+    ax.axhline(SLO_S, color="red", linestyle="--", label=f"SLO {SLO_S:g} s")
+    if runs and "saturated" in runs[0][0] and _column(runs, "saturated").any():
+        sat = _column(runs, "saturated").mean(axis=0)
+        hit = sat > 0
+        ax.scatter(
+            t[hit],
+            np.full(hit.sum(), 0.0015),
+            marker="|",
+            color="k",
+            s=60,
+            label="saturated (share of runs)",
+            alpha=np.clip(sat[hit], 0.2, 1.0),
+        )
+    ax.set_yscale("log")
+    ax.set(title=f"{controller}: mean response time", xlabel="sample (5 s)", ylabel="s (log)")
+    handles, labels = [], []
+    for a in axes:
+        h, lab = a.get_legend_handles_labels()
+        for hh, ll in zip(h, lab, strict=True):
+            if ll not in labels:
+                handles.append(hh)
+                labels.append(ll)
+    handles.append(plt.Rectangle((0, 0), 1, 1, color="0.9"))
+    labels.append("+500-client phase")
+    fig.legend(handles, labels, loc="lower center", ncol=len(labels), frameon=False)
+    runs_text = f"{len(runs)} run{'s' if len(runs) > 1 else ''}"
+    fig.suptitle(f"{title} ({runs_text})" if title else runs_text)
+    fig.tight_layout(rect=(0, 0.08, 1, 0.95))
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return True
+
+
+def plot_summary(path: Path, tables: dict[str, dict[str, list[Summary]]], title: str) -> bool:
+    """Fig. 13: average mRT and SLO obedience per controller, one bar per table (e.g. SISO
+    and MIMO), mean over runs with the std as the error bar."""
+    plt = _pyplot()
+    if plt is None:
+        return False
+    names = list(dict.fromkeys(c for table in tables.values() for c in table))
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.2))
+    width = 0.8 / max(len(tables), 1)
+    x = np.arange(len(names))
+    for j, (label, table) in enumerate(tables.items()):
+        for ax, metric in zip(axes, ("mean_mrt_s", "slo_obedience"), strict=True):
+            vals = [[getattr(s, metric) for s in table.get(c, [])] for c in names]
+            mean = [float(np.mean(v)) if v else np.nan for v in vals]
+            std = [float(np.std(v)) if v else 0.0 for v in vals]
+            ax.bar(x + (j - (len(tables) - 1) / 2) * width, mean, width, yerr=std, label=label)
+    axes[0].axhline(SLO_S, color="red", linestyle="--", label=f"SLO {SLO_S:g} s")
+    axes[0].set(title="average mRT", ylabel="s")
+    axes[1].set(title="SLO obedience (request-weighted)", ylabel="share of requests")
+    axes[1].set_ylim(0, 1.05)
+    for ax in axes:
+        ax.set_xticks(x, names, rotation=20)
+    axes[1].legend(loc="center left", bbox_to_anchor=(1.0, 0.5), frameon=False)
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return True
+
+
+def plot_curves(
+    path: Path,
+    xlabel: str,
+    curves: dict[str, list[tuple[float, list[float]]]],
+    title: str,
+    ylabel: str = "average mRT (s)",
+    hline: float | None = SLO_S,
+    logx: bool = False,
+) -> bool:
+    """One line per label through (x, values over runs): mean, with the min-max band (the
+    parameter studies, Figs. 3, 5, 6 and the theta/sigma figure)."""
+    plt = _pyplot()
+    if plt is None:
+        return False
+    fig, ax = plt.subplots(figsize=(7.5, 4.2))
+    for label, pts in curves.items():
+        xs = np.array([p[0] for p in pts], dtype=float)
+        vals = [np.asarray(p[1], dtype=float) for p in pts]
+        ax.plot(xs, [v.mean() for v in vals], marker="o", label=label)
+        if any(len(v) > 1 for v in vals):
+            lo, hi = [v.min() for v in vals], [v.max() for v in vals]
+            ax.fill_between(xs, lo, hi, alpha=0.2, lw=0)
+    if hline is not None:
+        ax.axhline(hline, color="red", linestyle="--", label=f"SLO {hline:g} s")
+    if logx:
+        ax.set_xscale("log")
+    ax.set(xlabel=xlabel, ylabel=ylabel, title=title)
+    ax.legend(loc="center left", bbox_to_anchor=(1.0, 0.5), frameon=False)
     fig.tight_layout()
     fig.savefig(path, dpi=90)
     plt.close(fig)
