@@ -8,10 +8,20 @@ the server's listen queue: that is where a capped web tier makes clients wait. O
 loop in one process drives all clients (no thread or process per client: the load
 generator stays small on the machine's second CPU, and every request is timed exactly).
 
-Think time: TPC-W's (as RUBiS's client), exponential with the workload's mean (7 s,
-viresad.workloads), truncated at 70 s (`min(Exp(7 s), 70 s)`); each client starts with one
-think so that clients added at once do not fire in step. The table's per-state "transition
-waiting time" column is not used (RUBiS uses it only when TPC-W think time is off).
+Think time, by the workload's `think_model` (viresad.workloads; THINK_SAMPLERS here):
+* `exponential` (WL1): TPC-W's, as RUBiS's client draws it with its TPC-W think time on:
+  exponential with the workload's mean (7 s), truncated at 70 s (`min(Exp(7 s), 70 s)`).
+* `transition` (WL2): RUBiS's client with its TPC-W think time off. Its rules, read in
+  RUBiS's `edu/rice/rubis/client/TransitionTable.java` (`nextState`) and `UserSession.java`
+  (`run`): the next page is drawn from the current page's column, then the client sleeps
+  the "Transition waiting time" of the page it goes to (the last column, milliseconds,
+  deterministic per page) and requests it. A Back transition sleeps the Back row's waiting
+  time (0 in the table) and requests the previous page; End of Session sleeps the End row's
+  (0) and the new session requests Home at once. Implemented as such (RUBiS's slow-down
+  factor is 1; its bounded transitions per session and its reset to Home after an error
+  reply are not).
+Each client starts with one think so that clients added at once do not fire in step: an
+exponential one, or under `transition` a uniform offset in [0, 2 x the workload's mean).
 
 Transition table (`browse_only_transitions.txt`, from the RUBiS distribution, Copyright
 2002 Rice University, E. Cecchet and J. Marguerite, BSD-style licence; see README.md
@@ -60,6 +70,11 @@ def think_time(rng: random.Random, mean_s: float, max_s: float = THINK_MAX_S) ->
     return min(rng.expovariate(1.0 / mean_s), max_s)
 
 
+# How a Session reached its current page (Session.move)
+START, PAGE, BACK_MOVE, END = "start", "page", "back", "end"
+END_ROW = "End of Session"
+
+
 @dataclass(frozen=True)
 class TransitionTable:
     states: tuple[str, ...]
@@ -84,8 +99,10 @@ class TransitionTable:
             values = [float(c) if c.strip() else 0.0 for c in cells[1 : n_cols + 1]]
             if label == "Back probability":
                 back = values
-            elif label == "End of Session":
+                wait[BACK] = _wait_cell(cells, n_cols)
+            elif label == END_ROW:
                 end = values
+                wait[END_ROW] = _wait_cell(cells, n_cols)
             elif label.endswith("probability"):
                 continue
             else:
@@ -155,6 +172,12 @@ class TransitionTable:
         return targets[-1]
 
 
+def _wait_cell(cells: list[str], n_cols: int) -> float:
+    """A row's "Transition waiting time" (ms), 0 when the cell is empty."""
+    text = cells[n_cols + 1].strip() if len(cells) > n_cols + 1 else ""
+    return float(text) if text else 0.0
+
+
 @dataclass
 class Session:
     """One user's walk: the current page, the pages to go back to, its category/region."""
@@ -167,21 +190,23 @@ class Session:
     category: int = 1
     region: int = 1
     page: int = 0
+    move: str = START  # how the current page was reached: START, PAGE, BACK_MOVE or END
 
     def next_state(self) -> str:
         if self.state is None:
             self.stack.clear()
-            self.state = "Home"
+            self.state, self.move = "Home", START
             return self.state
         nxt = self.table.draw(self.rng, self.state)
         if nxt is None:  # end of session: the next request starts a new one at Home
-            self.state = None
             self.stack.clear()
-            self.state = "Home"
+            self.state, self.move = "Home", END
             return self.state
         if nxt == BACK:
             nxt = self.stack.pop() if self.stack else "Home"
+            self.move = BACK_MOVE
         else:
+            self.move = PAGE
             self.stack.append(self.state)
             if len(self.stack) > 50:
                 del self.stack[0]
@@ -216,6 +241,39 @@ class Session:
         if state in ("ViewUserInfo", "AboutMe"):
             return f"{path}?userId={rnd(1, self.ids['users'])}"
         return path
+
+
+class ExponentialThink:
+    """WL1: min(Exp(mean), max) before every request, the first one included."""
+
+    def __init__(self, rng: random.Random, table: TransitionTable, mean_s: float, max_s: float):
+        self.rng, self.mean_s, self.max_s = rng, mean_s, max_s
+
+    def before(self, session: Session) -> float:
+        return think_time(self.rng, self.mean_s, self.max_s)
+
+
+class TransitionThink:
+    """WL2: the waiting time of the move just made (module docstring), in seconds; the
+    client's first request waits a uniform offset in [0, 2 x mean) instead."""
+
+    def __init__(self, rng: random.Random, table: TransitionTable, mean_s: float, max_s: float):
+        self.rng, self.table, self.mean_s = rng, table, mean_s
+        self.started = False
+
+    def before(self, session: Session) -> float:
+        if not self.started:
+            self.started = True
+            return self.rng.uniform(0.0, 2.0 * self.mean_s)
+        wait = self.table.wait_ms
+        row = {START: None, END: END_ROW, BACK_MOVE: BACK}.get(session.move, session.state)
+        return wait.get(row, 0.0) / 1000.0 if row is not None else 0.0
+
+
+THINK_SAMPLERS: dict[str, type[ExponentialThink] | type[TransitionThink]] = {
+    "exponential": ExponentialThink,
+    "transition": TransitionThink,
+}
 
 
 @dataclass(frozen=True)
@@ -255,8 +313,8 @@ class ClientEmulator:
     each thinking `think_mean_s` on average.
 
     A client whose index is no longer below the target stops after its current think or
-    request. `rate_factor(second)` (WL2's burstiness; 1 by default) divides the think times
-    drawn in that second.
+    request. `think_model` is the workload's (THINK_SAMPLERS). `rate_factor(second)`
+    (a workload's burstiness; 1 by default) divides the think times drawn in that second.
     """
 
     def __init__(
@@ -267,6 +325,7 @@ class ClientEmulator:
         ids: dict[str, int],
         *,
         think_mean_s: float,
+        think_model: str = "exponential",
         seed: int = 1,
         table: TransitionTable | None = None,
         think_max_s: float = THINK_MAX_S,
@@ -277,6 +336,9 @@ class ClientEmulator:
         self.host, self.port, self.target, self.ids = host, port, target, ids
         self.table = table or TransitionTable.packaged()
         self.seed = seed
+        if think_model not in THINK_SAMPLERS:
+            raise ValueError(f"think_model must be one of {', '.join(THINK_SAMPLERS)}")
+        self.think_model = think_model
         self.think_mean_s, self.think_max_s, self.timeout_s = think_mean_s, think_max_s, timeout_s
         self.rate_factor = rate_factor or (lambda _s: 1.0)
         self.now = now
@@ -286,18 +348,22 @@ class ClientEmulator:
         self._tasks: dict[int, asyncio.Task[None]] = {}
         self._target_now = 0
 
-    def _think(self, rng: random.Random) -> float:
-        factor = self.rate_factor(int(self.now() - self.t0))
-        return think_time(rng, self.think_mean_s, self.think_max_s) / max(factor, 1e-3)
+    def sampler(self, rng: random.Random) -> ExponentialThink | TransitionThink:
+        """One client's think times (its own sampler: TransitionThink keeps a first flag)."""
+        kind = THINK_SAMPLERS[self.think_model]
+        return kind(rng, self.table, self.think_mean_s, self.think_max_s)
 
     async def _client(self, index: int) -> None:
         rng = random.Random(self.seed * 1_000_003 + index)
         session = Session(self.table, rng, self.ids)
+        think = self.sampler(rng)
         while True:
-            await asyncio.sleep(self._think(rng))
+            # RUBiS's order: draw the next page, wait that move's think time, request it
+            state = session.next_state()
+            factor = self.rate_factor(int(self.now() - self.t0))
+            await asyncio.sleep(think.before(session) / max(factor, 1e-3))
             if index >= self._target_now:
                 return
-            state = session.next_state()
             path = session.url(state)
             t = self.now()
             status = await http_get(self.host, self.port, path, self.timeout_s)

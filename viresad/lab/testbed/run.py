@@ -481,6 +481,7 @@ def run_testbed(
                 seed=seed,
                 timeout_s=REQUEST_TIMEOUT_S,
                 think_mean_s=wl.think_s,
+                think_model=getattr(wl, "think_model", "exponential"),
                 rate_factor=rate_factor(wl, seed),
             )
             t0 = time.monotonic()
