@@ -273,10 +273,12 @@ def _run_experiment(args: argparse.Namespace) -> int:
         raise UsageError("--static-clients and --clients N >= 1 go together")
     if args.backend == "cgroup" and (args.mimo or args.sweep or args.clients):
         raise UsageError("--mimo, --sweep and --clients run on the simulated host only")
+    theta = _overrides(args).get("theta")  # --theta with --mimo: the group's (else 0.1)
     if args.mimo:
         for ctl in controllers:
             if experiment.uses_group(ctl, True):
-                grouped = group_params(replace(params, filter=ctl), {})
+                own = {} if theta is None else {"theta": theta}
+                grouped = group_params(replace(params, filter=ctl), own)
                 _refuse_problems(f"MIMO {ctl}", grouped, _overrides(args), grouped=True)
     seeds = [args.seed + k for k in range(args.repeat)]
     out = Path(args.out) if args.out else None
@@ -284,7 +286,7 @@ def _run_experiment(args: argparse.Namespace) -> int:
         sweep = experiment.parse_sweep(args.sweep) if args.sweep else None
     except ValueError as err:
         raise UsageError(str(err)) from None
-    kw = {"mimo": args.mimo, "static_clients": args.clients, "out": out}
+    kw = {"mimo": args.mimo, "static_clients": args.clients, "out": out, "group_theta": theta}
     if sweep:
         text = experiment.run_sweep(*sweep, controllers, args.workload, seeds, params, **kw)
     else:

@@ -80,6 +80,8 @@ def test_mimo_runs_one_group_with_theta_01():
     _, siso = run_controller("hinf", "wl1", 1, p)
     _, mimo = run_controller("hinf", "wl1", 1, p, mimo=True)
     assert mimo != siso  # theta 0.1 and eq. (covariance) instead of the SISO theta 0.7
+    _, theta7 = run_controller("hinf", "wl1", 1, p, mimo=True, group_theta=0.7)
+    assert theta7 != mimo and theta7.mean_mrt_s > mimo.mean_mrt_s  # the group's own theta
     _, static = run_controller("static", "wl1", 1, p, mimo=True)
     assert static == run_controller("static", "wl1", 1, p)[1]  # no filter, nothing to group
 

@@ -118,17 +118,20 @@ def run_controller(
     static_clients: int | None = None,
     intervals: int | None = None,
     host: PlantConfig | None = None,
+    group_theta: float | None = None,
 ) -> tuple[list[dict[str, float]], Summary]:
     """One closed-loop run (the workload's period unless `intervals`); returns per-interval
     rows (viresad.lab.results) and the paper's summary figures. `host`: another plant
-    calibration (its workload, seed and clients are this call's)."""
+    calibration (its workload, seed and clients are this call's). `group_theta`: the MIMO
+    group's theta (default GROUP_DEFAULT_THETA = 0.1, the paper's MIMO choice)."""
     if controller not in CONTROLLERS:
         raise ValueError(f"unknown controller {controller!r}")
     wl = WORKLOADS[workload]
     p = controller_params(controller, params)
     groups: tuple[GroupSpec, ...] = ()
     if uses_group(controller, mimo):
-        groups = (GroupSpec(MIMO_GROUP, TIERS, group_params(p, {})),)
+        theta = {} if group_theta is None else {"theta": group_theta}
+        groups = (GroupSpec(MIMO_GROUP, TIERS, group_params(p, theta)),)
     config = Config(controller=p, groups=groups, sample_period=1.0, interval=INTERVAL_S)
     clock = ManualClock()
     plant_config = replace(
@@ -256,6 +259,7 @@ def run_table(
     mimo: bool = False,
     static_clients: int | None = None,
     out: Path | None = None,
+    group_theta: float | None = None,
 ) -> str:
     """The paper's table for the controllers (with --out: each one's CSV, JSON and plot,
     and the Fig. 13-style summary)."""
@@ -264,6 +268,8 @@ def run_table(
         kwargs["mimo"] = True
     if static_clients is not None:
         kwargs["static_clients"] = static_clients
+    if group_theta is not None:
+        kwargs["group_theta"] = group_theta
     title = run_title(workload, backend, seeds, params, mimo)
     tables: dict[str, list[Summary]] = {}
     for ctl in controllers:
@@ -291,6 +297,7 @@ def run_sweep(
     mimo: bool = False,
     static_clients: int | None = None,
     out: Path | None = None,
+    group_theta: float | None = None,
 ) -> str:
     """A parameter study on the simulated host: every controller at every value, average
     mRT and SLO obedience (mean ± std over the seeds); with --out a CSV and the plot named
@@ -301,10 +308,9 @@ def run_sweep(
     for ctl in controllers:
         for value in values:
             p = replace(params, **{name: cast(value)})
-            runs = [
-                run_controller(ctl, workload, s, p, mimo=mimo, static_clients=static_clients)[1]
-                for s in seeds
-            ]
+            theta = float(value) if name == "theta" else group_theta
+            kw = {"mimo": mimo, "static_clients": static_clients, "group_theta": theta}
+            runs = [run_controller(ctl, workload, s, p, **kw)[1] for s in seeds]
             mrt = [r.mean_mrt_s for r in runs]
             slo = [r.slo_obedience for r in runs]
             curves.setdefault(ctl, []).append((value, mrt))

@@ -270,6 +270,7 @@ def plot_curves(
     ylabel: str = "average mRT (s)",
     hline: float | None = SLO_S,
     logx: bool = False,
+    bands: tuple[float, float] | None = None,
 ) -> bool:
     """One line per label through (x, values over runs): mean, with the min-max band (the
     parameter studies, Figs. 3, 5, 6 and the theta/sigma figure)."""
@@ -286,6 +287,8 @@ def plot_curves(
             ax.fill_between(xs, lo, hi, alpha=0.2, lw=0)
     if hline is not None:
         ax.axhline(hline, color="red", linestyle="--", label=f"SLO {hline:g} s")
+    if bands is not None:
+        ax.axhspan(*bands, color="0.85", lw=0, zorder=0, label="target range")
     if logx:
         ax.set_xscale("log")
     ax.set(xlabel=xlabel, ylabel=ylabel, title=title)
