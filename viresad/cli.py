@@ -43,7 +43,12 @@ def _parser() -> argparse.ArgumentParser:
     rp = sub.add_parser(
         "replay", allow_abbrev=False, help="replay a usage trace through the controllers (offline)"
     )
-    rp.add_argument("trace", metavar="TRACE", help="CSV or .csv.gz with time,domain,usage")
+    rp.add_argument(
+        "trace",
+        metavar="TRACE",
+        nargs="+",
+        help="CSV or .csv.gz with time,domain,usage (.parquet files or directories: fleet extra)",
+    )
     rp.add_argument(
         "--config",
         dest="replay_config",
@@ -65,6 +70,7 @@ def _parser() -> argparse.ArgumentParser:
     )
     rp.add_argument("--out", metavar="OUT.csv", help="write every interval's prediction/allocation")
     rp.add_argument("--format", choices=("text", "json"), default="text")
+    _add_fleet_flags(rp)  # viresad/fleet/cli.py
 
     ex = sub.add_parser(
         "experiment",
@@ -216,9 +222,22 @@ def _experiment_params(args: argparse.Namespace, controllers: list[str]) -> Filt
     return params
 
 
+def _add_fleet_flags(parser: argparse.ArgumentParser) -> None:
+    from viresad.fleet.cli import add_flags
+
+    add_flags(parser)
+
+
 def _run_replay(args: argparse.Namespace) -> int:
     config = load(args.replay_config) if args.replay_config else Config()
     filters, plan = _replay_plan(args, config)
+    from viresad.fleet.cli import run_replay, wanted
+
+    if wanted(args):  # Arrow, when installed, or what only it reads (Parquet, Dask)
+        return run_replay(args, filters, plan)
+    if len(args.trace) > 1:
+        raise UsageError("several traces in one call need the fleet extra (pyarrow)")
+    args.trace = args.trace[0]
     trace = read_trace(args.trace)
     grouped = {d for g in plan.groups for d in g.domains}
     absent = sorted(grouped - set(trace.domains()))

@@ -1,5 +1,9 @@
 """Read a usage trace: CSV (or .csv.gz) with header `time,domain,usage`.
 
+Optional columns `usage_max` and `usage_std` (the max and standard deviation of the
+interval's 1-s samples, as `viresad record` writes them) are read when present; an empty
+cell is NaN (unknown). viresad/fleet/io.py reads the same format (and Parquet) through Arrow.
+
 One row per domain per control interval, usage in percent of one pCPU; rows may interleave
 domains. Used by `viresad replay` and by the fake backend's `trace` demand model.
 
@@ -34,6 +38,8 @@ class Trace:
     time_s: np.ndarray  # per row, input order
     domain: tuple[str, ...]  # per row
     usage_pct: np.ndarray  # per row
+    usage_max: np.ndarray | None = None  # per row, NaN where unknown; None: no such column
+    usage_std: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.domain)
@@ -43,6 +49,7 @@ class Trace:
 
 
 REQUIRED = ("time", "domain", "usage")
+OPTIONAL = ("usage_max", "usage_std")
 MAX_USAGE_PCT = 100.0 * 4096 * 1.1  # 4096 vCPUs (Xen's most), with the samples' 10 %
 _DECIMAL = re.compile(r"[+-]?(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][+-]?[0-9]+)?")
 
@@ -103,6 +110,7 @@ def read_trace(path: str | Path) -> Trace:
     times: list[float] = []
     names: list[str] = []
     usage: list[float] = []
+    extra: dict[str, list[float]] = {}
     last_time: dict[str, float] = {}
     try:
         with fh:
@@ -121,6 +129,8 @@ def read_trace(path: str | Path) -> Trace:
                     f"(header is {','.join(header)!r}; expected time,domain,usage)"
                 )
             ti, di, ui = (header.index(c) for c in REQUIRED)
+            extra = {c: [] for c in OPTIONAL if c in header}
+            xi = {c: header.index(c) for c in extra}
             width = len(header)
             for row in reader:
                 line = reader.line_num
@@ -150,6 +160,8 @@ def read_trace(path: str | Path) -> Trace:
                         f"{where}:{line}: time {t:g} for domain {name!r} is not after its "
                         f"previous row ({prev:g}); rows of a domain must be in time order"
                     )
+                for c, values in extra.items():
+                    values.append(_optional(row[xi[c]], c, where, line))
                 last_time[name] = t
                 times.append(t)
                 names.append(name)
@@ -160,7 +172,25 @@ def read_trace(path: str | Path) -> Trace:
         raise TraceError(f"{where}: cannot read: {_one_line(exc)}") from exc
     if not names:
         raise TraceError(f"{where}: no data rows after the header")
-    return Trace(where, np.asarray(times), tuple(names), np.asarray(usage))
+    opt = {c: np.asarray(v, dtype=float) for c, v in extra.items()}
+    return Trace(
+        where,
+        np.asarray(times),
+        tuple(names),
+        np.asarray(usage),
+        opt.get("usage_max"),
+        opt.get("usage_std"),
+    )
+
+
+def _optional(text: str, column: str, where: str, line: int) -> float:
+    """An optional column's cell: empty is NaN (unknown), else a number in range."""
+    if not text.strip():
+        return math.nan
+    value = _number(text, column, where, line)
+    if not 0 <= value <= MAX_USAGE_PCT:
+        raise TraceError(f"{where}:{line}: {column} {value:g} out of [0, {MAX_USAGE_PCT:g}]")
+    return value
 
 
 def _one_line(exc: BaseException) -> str:

@@ -1,0 +1,166 @@
+"""Replay through Arrow (viresad/fleet): same output as the plain replay, byte for byte for
+CSV; Parquet in and out; streaming batches of domains; the same refusals."""
+
+import gzip
+import json
+
+import numpy as np
+import pytest
+
+pa = pytest.importorskip("pyarrow")
+pq = pytest.importorskip("pyarrow.parquet")
+
+from support.bad_inputs import BAD_TRACES  # noqa: E402
+from support.paths import DATA  # noqa: E402
+
+from viresad.cli import main  # noqa: E402
+from viresad.fleet.io import Batch, iter_batches  # noqa: E402
+from viresad.fleet.run import replay_local  # noqa: E402
+from viresad.params import FilterParams  # noqa: E402
+from viresad.replay import replay, summarize, write_runs_csv  # noqa: E402
+from viresad.trace import read_trace  # noqa: E402
+
+TRACE = DATA / "two-tier.csv"
+ALL = ["kalman", "hinf", "mcckf", "last", "oracle", "adaptive"]
+
+
+def params(_):
+    return FilterParams()
+
+
+def _plain(path, filters, out):
+    trace = read_trace(path)
+    runs = [replay(trace, f, params) for f in filters]
+    write_runs_csv(out, trace, runs)
+    return [summarize(trace, r) for r in runs]
+
+
+def _fleet_like(tmp_path, n_domains=7, n_steps=40, seed=3):
+    """Domains one after another (as PlanetLab's files), with odd values for formatting."""
+    rng = np.random.default_rng(seed)
+    lines = ["time,domain,usage"]
+    for d in range(n_domains):
+        level = rng.uniform(0, 90)
+        for k in range(n_steps):
+            u = max(0.0, level + rng.normal(0, 15))
+            lines.append(f"{300 * k},vm-{d},{u:.7g}")
+    path = tmp_path / "fleet.csv"
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+@pytest.mark.parametrize("filters", [["mcckf"], ALL])
+def test_csv_out_is_byte_identical_to_the_plain_writer(tmp_path, filters):
+    for path in (TRACE, _fleet_like(tmp_path)):
+        old, new = tmp_path / "old.csv", tmp_path / "new.csv"
+        sums = _plain(path, filters, old)
+        result = replay_local(path, filters, params, out=new)
+        assert new.read_bytes() == old.read_bytes()
+        assert result.summaries == sums  # the same floats, not only close
+
+
+def test_the_cli_on_several_traces_and_a_gzip(tmp_path, capsys):
+    gz = tmp_path / "t.csv.gz"
+    gz.write_bytes(gzip.compress(TRACE.read_bytes()))
+    assert (
+        main(["replay", str(TRACE), str(gz), "--compare", "kalman,oracle", "--format", "json"]) == 0
+    )
+    doc = json.loads(capsys.readouterr().out)
+    a, b = doc["traces"]
+    assert a["filters"] == b["filters"] and a["domains"] == 2
+    out = tmp_path / "outs"
+    assert main(["replay", str(TRACE), str(gz), "--out", str(out)]) == 0
+    assert (out / "two-tier.csv").read_bytes() == (out / "t.csv").read_bytes()
+
+
+def _sorted(path):
+    t = pq.read_table(path)
+    t = t.set_column(1, "domain", t.column("domain").cast(pa.string()))
+    return t.sort_by([("domain", "ascending"), ("time", "ascending")])
+
+
+def test_parquet_in_and_out_match_csv(tmp_path):
+    src = _fleet_like(tmp_path)
+    ref = replay_local(src, ALL, params, out=tmp_path / "ref.parquet")
+    # the input as a Parquet file, then as a directory partitioned by domain (hive)
+    table = pa.csv.read_csv(
+        src, convert_options=pa.csv.ConvertOptions(column_types={"domain": pa.string()})
+    )
+    pq.write_table(table, tmp_path / "in.parquet", row_group_size=50)
+    pq.write_to_dataset(table, tmp_path / "by-domain", partition_cols=["domain"])
+    for src2 in (tmp_path / "in.parquet", tmp_path / "by-domain"):
+        got = replay_local(src2, ALL, params, out=tmp_path / "o.parquet", batch_domains=2)
+        assert got.domains == 7
+        for s, r in zip(got.summaries, ref.summaries, strict=True):
+            assert s.slack == pytest.approx(r.slack, rel=1e-12)
+            assert s.shortfall == r.shortfall
+        a, b = _sorted(tmp_path / "o.parquet"), _sorted(tmp_path / "ref.parquet")
+        for col in b.column_names:
+            if col != "domain":
+                assert a.column(col).to_pylist() == b.column(col).to_pylist(), col
+
+
+def test_streaming_batches_hold_whole_domains_and_give_the_same_rows(tmp_path):
+    src = _fleet_like(tmp_path, n_domains=9)
+    batches = list(iter_batches(src, batch_domains=2))
+    assert [len(b.names) for b in batches] == [2, 2, 2, 2, 1]
+    whole, streamed = tmp_path / "whole.csv", tmp_path / "streamed.csv"
+    a = replay_local(src, ALL, params, out=whole, batch_domains=0)
+    b = replay_local(src, ALL, params, out=streamed, batch_domains=2)
+    assert streamed.read_bytes() == whole.read_bytes()
+    for s, r in zip(a.summaries, b.summaries, strict=True):
+        assert s.intervals == r.intervals and s.shortfall == r.shortfall
+        assert s.slack == pytest.approx(r.slack, rel=1e-12)
+
+
+def test_streaming_refuses_a_domain_whose_rows_are_apart(tmp_path, capsys):
+    out = tmp_path / "o.csv"
+    assert main(["replay", str(TRACE), "--batch-domains", "1", "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "has rows apart" in err and "--batch-domains 0" in err and err.count("\n") == 1
+    assert not out.exists() and list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize(("text", "message"), BAD_TRACES)
+def test_bad_parquet_rows_are_named_by_row(tmp_path, capsys, text, message):
+    """The plain reader's checks, on Parquet: file, row, problem; exit 2; nothing written."""
+    path = tmp_path / "bad.csv"
+    path.write_text(text)
+    try:
+        table = pa.csv.read_csv(
+            path,
+            convert_options=pa.csv.ConvertOptions(
+                column_types={"domain": pa.string(), "time": pa.float64(), "usage": pa.float64()}
+            ),
+        )
+    except (pa.ArrowInvalid, pa.ArrowTypeError):
+        pytest.skip("not representable as a typed Parquet table")
+    if set(table.column_names) != {"time", "domain", "usage"} or table.num_rows == 0:
+        pytest.skip("header problems are CSV's")
+    pq.write_table(table, tmp_path / "bad.parquet")
+    out = tmp_path / "o.csv"
+    assert main(["replay", str(tmp_path / "bad.parquet"), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "bad.parquet: row " in err and err.count("\n") == 1
+    assert not out.exists()
+
+
+def test_optional_columns_reach_the_bank(tmp_path, monkeypatch):
+    from viresad.filters.bank import SisoBank
+
+    seen = []
+    step = SisoBank.step
+
+    def spy(self, slots, y, cap=None, throttled=None, usage_max=None, usage_std=None):
+        seen.append((usage_max, usage_std))
+        return step(self, slots, y, cap, throttled, usage_max=usage_max, usage_std=usage_std)
+
+    monkeypatch.setattr(SisoBank, "step", spy)
+    path = tmp_path / "t.csv"
+    path.write_text("time,domain,usage,usage_max,usage_std\n5,a,3,9,1.5\n10,a,4,,\n")
+    trace = read_trace(path)
+    assert trace.usage_max[0] == 9 and np.isnan(trace.usage_std[1])
+    replay_local(path, ["adaptive"], params)
+    assert [m.tolist()[0] for m, _ in seen][:1] == [9.0] and np.isnan(seen[1][1][0])
+    back = Batch.from_trace(trace).to_trace()
+    assert back.domain == trace.domain and back.usage_max.tolist()[0] == 9.0

@@ -1,0 +1,114 @@
+"""Flags and command bodies of `viresad replay` (fleet part) and `viresad frontier`.
+
+Imported by viresad/cli.py for its argument wiring: nothing here imports pyarrow or dask
+at module level, so the daemon's command line works without the fleet extra.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from viresad.config import Config
+from viresad.fleet import have_arrow, require_arrow
+from viresad.trace import TraceError
+
+
+def add_flags(parser: argparse.ArgumentParser) -> None:
+    g = parser.add_argument_group("fleet scale (the fleet extra: pip install 'viresad[fleet]')")
+    g.add_argument(
+        "--engine",
+        choices=("local", "dask"),
+        default="local",
+        help="local: this process; dask: the parts of a Parquet dataset on a Dask cluster",
+    )
+    g.add_argument(
+        "--scheduler",
+        metavar="ADDRESS",
+        help="Dask scheduler (tcp://host:8786); default: a LocalCluster on this machine",
+    )
+    g.add_argument(
+        "--workers", type=int, default=2, help="LocalCluster workers (without --scheduler)"
+    )
+    g.add_argument(
+        "--batch-domains",
+        type=int,
+        metavar="N",
+        help="replay N domains at a time (bounded memory; a domain's rows must be together); "
+        "0: the whole trace at once; default: at once below 256 MB, else 10000",
+    )
+
+
+def _needs_arrow(args: argparse.Namespace) -> bool:
+    if args.engine == "dask" or args.batch_domains is not None:
+        return True
+    outs = [args.out] if getattr(args, "out", None) else []
+    return any(str(p).endswith(".parquet") or Path(p).is_dir() for p in [*args.trace, *outs])
+
+
+def wanted(args: argparse.Namespace) -> bool:
+    """Replay through Arrow: when it is installed, or when the input or flags need it."""
+    if have_arrow():
+        return True
+    if _needs_arrow(args) or len(args.trace) > 1:
+        require_arrow("this replay (Parquet, several traces, --engine or --batch-domains)")
+    return False
+
+
+def _out_for(args: argparse.Namespace, trace: str, kind: str) -> str | None:
+    if not args.out:
+        return None
+    if len(args.trace) == 1:
+        return args.out
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    name = Path(trace).name
+    for suffix in (".gz", ".csv", ".parquet"):
+        name = name.removesuffix(suffix)
+    return str(out / name) + "/" if kind == "dir" else str(out / f"{name}.csv")
+
+
+def run_replay(args: argparse.Namespace, filters: list[str], plan: Config) -> int:
+    from viresad.fleet.run import check_input, replay_local
+    from viresad.replay import format_table
+
+    if args.engine == "dask" and plan.groups:
+        raise TraceError("--engine dask: MIMO groups are replayed by the local engine only")
+    if len(args.trace) > 1 and args.out and Path(args.out).suffix:
+        raise TraceError(f"--out {args.out}: several traces are written into a directory")
+    results = []
+    for trace in args.trace:
+        check_input(trace)
+        if args.engine == "dask":
+            from viresad.fleet.dask_engine import replay_dask
+
+            out = _out_for(args, trace, "dir")
+            result = replay_dask(
+                trace,
+                filters,
+                plan.params_for,
+                out,
+                args.scheduler,
+                args.workers,
+                args.batch_domains,
+            )
+        else:
+            out = _out_for(args, trace, "csv")
+            result = replay_local(
+                trace, filters, plan.params_for, plan.groups, out, args.batch_domains
+            )
+        results.append(result)
+    docs = [
+        {
+            "trace": r.path,
+            "domains": r.domains,
+            "filters": [s.as_dict() for s in r.summaries],
+        }
+        for r in results
+    ]
+    if args.format == "json":
+        print(json.dumps(docs[0] if len(docs) == 1 else {"traces": docs}, indent=2))
+    else:
+        print("\n\n".join(format_table(r.path, r.summaries) for r in results))
+    return 0

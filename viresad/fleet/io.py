@@ -1,0 +1,397 @@
+"""Columnar trace I/O through Arrow: CSV, CSV.gz, Parquet files and directories of them.
+
+A trace is read as a stream of `Batch`es, each holding whole domains (a domain's rows never
+span two batches), so memory is bounded by the batch, not by the trace. Every batch is
+checked as viresad/trace.py checks a CSV (finite numbers, usage in range, a domain's rows
+in time order); for a small CSV a problem is reported by that reader itself, so its
+messages (file:line: problem) are the same, byte for byte; a large file or a Parquet
+dataset names the data row (file: row N: problem).
+"""
+
+from __future__ import annotations
+
+import csv
+import gzip
+import io
+import os
+import stat
+import zlib
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+import pyarrow.csv as pacsv
+import pyarrow.dataset as ds
+
+from viresad import trace as plain
+from viresad.trace import OPTIONAL, REQUIRED, Trace, TraceError, read_trace
+
+EXACT_BYTES = 64 << 20  # a CSV this small has its problems told by the plain reader (lines)
+WHOLE_BYTES = 256 << 20  # auto: read an input this small at once (any row order)
+BATCH_DOMAINS = 10_000  # auto: domains per batch when streaming (x 288 rows: ~0.2 GB)
+_READ_BLOCK = 16 << 20
+
+
+@dataclass(frozen=True)
+class Batch:
+    """Rows of whole domains: per-row arrays, the domain as a code into `names`."""
+
+    path: str
+    time_s: np.ndarray
+    codes: np.ndarray  # int64 per row, into names
+    names: tuple[str, ...]  # distinct, in order of first appearance
+    usage_pct: np.ndarray
+    usage_max: np.ndarray | None = None
+    usage_std: np.ndarray | None = None
+
+    def __len__(self) -> int:
+        return len(self.codes)
+
+    def to_trace(self) -> Trace:
+        names = np.asarray(self.names, dtype=object)
+        return Trace(
+            self.path,
+            self.time_s,
+            tuple(names[self.codes].tolist()),
+            self.usage_pct,
+            self.usage_max,
+            self.usage_std,
+        )
+
+    @classmethod
+    def from_trace(cls, trace: Trace) -> Batch:
+        names = trace.domains()
+        index = {d: i for i, d in enumerate(names)}
+        codes = np.fromiter((index[d] for d in trace.domain), np.int64, len(trace))
+        return cls(
+            trace.path,
+            trace.time_s,
+            codes,
+            tuple(names),
+            trace.usage_pct,
+            trace.usage_max,
+            trace.usage_std,
+        )
+
+
+def is_parquet(path: str | Path) -> bool:
+    p = Path(path)
+    return p.suffix == ".parquet" or p.is_dir()
+
+
+def parts_of(path: str | Path) -> list[Path]:
+    """The files of an input, in a fixed order: the file itself, or a directory's
+    .parquet files (recursively: hive partitions such as domain=web/), sorted by path."""
+    p = Path(path)
+    if not p.is_dir():
+        return [p]
+    files = sorted(f for f in p.rglob("*.parquet") if f.is_file())
+    if not files:
+        raise TraceError(f"{p}: a directory with no .parquet file")
+    return files
+
+
+def input_bytes(path: str | Path) -> int:
+    return sum(f.stat().st_size for f in parts_of(path))
+
+
+def read_whole(path: str | Path) -> Batch:
+    """The whole input as one batch, rows in input order (any interleaving of domains)."""
+    batches = list(iter_batches(path, batch_domains=0))
+    return batches[0]
+
+
+def iter_batches(
+    path: str | Path, batch_domains: int | None = None, part: Path | None = None
+) -> Iterator[Batch]:
+    """Batches of `batch_domains` whole domains (0: everything at once; None: at once when
+    the input is small, else BATCH_DOMAINS). Streaming needs a domain's rows together (one
+    run of rows, as PlanetLab's files and `viresad generate` write them).
+
+    `part`: only this file of a Parquet directory `path` (a Dask task's share)."""
+    path = Path(path)
+    where = str(part or path)
+    if batch_domains is None:
+        try:
+            small = input_bytes(path) <= WHOLE_BYTES
+        except OSError as exc:
+            raise TraceError(f"{path}: cannot open: {exc.strerror or exc}") from exc
+        batch_domains = 0 if small else BATCH_DOMAINS
+    if is_parquet(path):
+        chunks = _parquet_chunks(path, part)
+        exact = False
+    else:
+        chunks = _csv_chunks(path)
+        exact = path.stat().st_size <= EXACT_BYTES if path.exists() else False
+    yield from _batches(where, path, chunks, batch_domains, exact)
+
+
+# -- reading ------------------------------------------------------------------------------
+
+_TYPES = {"time": pa.float64(), "domain": pa.string(), "usage": pa.float64()}
+_TYPES.update({c: pa.float64() for c in OPTIONAL})
+
+
+def _check_regular(path: Path) -> None:
+    st = os.stat(path)
+    if not stat.S_ISREG(st.st_mode):
+        kinds = {
+            stat.S_IFIFO: "a FIFO",
+            stat.S_IFCHR: "a character device",
+            stat.S_IFBLK: "a block device",
+            stat.S_IFSOCK: "a socket",
+            stat.S_IFDIR: "a directory",
+        }
+        kind = kinds.get(stat.S_IFMT(st.st_mode), "not a file")
+        raise TraceError(f"{path}: is {kind}, not a regular file")
+
+
+def _raw_stream(path: Path) -> io.BufferedReader:
+    # non-blocking open (a FIFO that slipped past the stat check does not hang) then fstat
+    fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | os.O_NOCTTY | os.O_CLOEXEC)
+    try:
+        if not stat.S_ISREG(os.fstat(fd).st_mode):
+            raise TraceError(f"{path}: is not a regular file")
+        return os.fdopen(fd, "rb")
+    except BaseException:
+        os.close(fd)
+        raise
+
+
+def _header(path: Path) -> list[str]:
+    """The stripped header names (utf-8-sig: a BOM is not part of the first name)."""
+    with _raw_stream(path) as raw:
+        fh = gzip.GzipFile(fileobj=raw) if path.suffix == ".gz" else raw
+        text = io.TextIOWrapper(fh, encoding="utf-8-sig", newline="")
+        first = next(csv.reader(text), None)
+    if first is None:
+        raise TraceError(f"{path}: empty file (expected header time,domain,usage)")
+    return [h.strip() for h in first]
+
+
+def _columns(where: str, names: Sequence[str]) -> list[str]:
+    missing = [c for c in REQUIRED if c not in names]
+    if missing:
+        raise TraceError(
+            f"{where}:1: missing column(s) {', '.join(missing)} "
+            f"(header is {','.join(names)!r}; expected time,domain,usage)"
+        )
+    return [c for c in (*REQUIRED, *OPTIONAL) if c in names]
+
+
+def _csv_chunks(path: Path) -> Iterator[pa.RecordBatch]:
+    where = str(path)
+    try:
+        _check_regular(path)
+        header = _header(path)
+    except OSError as exc:
+        if isinstance(exc, gzip.BadGzipFile | EOFError):
+            raise TraceError(f"{where}: cannot read: {_one_line(exc)}") from exc
+        raise TraceError(f"{where}: cannot open: {exc.strerror or exc}") from exc
+    except (UnicodeDecodeError, EOFError, csv.Error, zlib.error) as exc:
+        raise TraceError(f"{where}: not a readable CSV trace: {_one_line(exc)}") from exc
+    wanted = _columns(where, header)
+    # unique names for Arrow; a repeated name is read from its first column, as csv does
+    seen: dict[str, int] = {}
+    unique = []
+    for h in header:
+        unique.append(h if h not in seen else f"{h}\x00{seen[h]}")
+        seen[h] = seen.get(h, 0) + 1
+    raw = _raw_stream(path)
+    stream: pa.NativeFile = pa.PythonFile(raw, mode="r")
+    if path.suffix == ".gz":
+        stream = pa.CompressedInputStream(stream, "gzip")
+    reader = pacsv.open_csv(
+        stream,
+        read_options=pacsv.ReadOptions(
+            column_names=unique, skip_rows=1, block_size=_READ_BLOCK, use_threads=True
+        ),
+        convert_options=pacsv.ConvertOptions(
+            column_types={c: _TYPES[c] for c in wanted}, include_columns=wanted
+        ),
+    )
+    try:
+        yield from reader
+    finally:
+        stream.close()
+
+
+def _parquet_chunks(path: Path, part: Path | None) -> Iterator[pa.RecordBatch]:
+    where = str(part or path)
+    files = [part] if part is not None else parts_of(path)
+    base = str(path) if path.is_dir() else None
+    try:
+        for f in files:
+            _check_regular(f)
+        dataset = ds.dataset(
+            [str(f) for f in files],
+            format="parquet",
+            partitioning="hive" if base else None,
+            partition_base_dir=base,
+        )
+    except OSError as exc:
+        raise TraceError(f"{where}: cannot open: {exc.strerror or exc}") from exc
+    except (pa.ArrowInvalid, pa.ArrowTypeError) as exc:
+        raise TraceError(f"{where}: not a readable Parquet trace: {_one_line(exc)}") from exc
+    wanted = _columns(where, dataset.schema.names)
+    try:
+        for batch in dataset.to_batches(columns=wanted, batch_size=1 << 20):
+            arrays = []
+            for name, col in zip(wanted, batch.columns, strict=True):
+                if pa.types.is_dictionary(col.type):
+                    col = col.dictionary_decode()
+                arrays.append(col.cast(_TYPES[name]))
+            yield pa.RecordBatch.from_arrays(arrays, names=wanted)
+    except (pa.ArrowInvalid, pa.ArrowTypeError, pa.ArrowNotImplementedError) as exc:
+        raise TraceError(f"{where}: not a readable Parquet trace: {_one_line(exc)}") from exc
+
+
+def _batches(
+    where: str,
+    path: Path,
+    chunks: Iterator[pa.RecordBatch],
+    batch_domains: int,
+    exact: bool,
+) -> Iterator[Batch]:
+    """Cut the stream of Arrow chunks into batches of whole domains and check each."""
+    pending: list[pa.Table] = []
+    pending_rows = 0
+    first_row = 0  # data row (0-based) of the first pending row
+    done: set[str] = set()
+    produced = False
+
+    def flush(table: pa.Table) -> Batch:
+        nonlocal first_row
+        batch = _to_batch(where, table, first_row, exact, path)
+        again = done.intersection(batch.names)
+        if again:
+            name = sorted(again)[0]
+            raise TraceError(
+                f"{where}: domain {name!r} has rows apart from each other (again after row "
+                f"{first_row}): streaming replays a domain's rows in one batch; sort the "
+                "trace by domain, or read it at once (--batch-domains 0)"
+            )
+        done.update(batch.names)
+        first_row += len(table)
+        return batch
+
+    try:
+        for chunk in chunks:
+            if chunk.num_rows == 0:
+                continue
+            pending.append(pa.Table.from_batches([chunk]))
+            pending_rows += chunk.num_rows
+            if batch_domains <= 0:
+                continue
+            table = pa.concat_tables(pending)
+            dom = table.column("domain")
+            # domain boundaries: the last domain may continue in the next chunk
+            change = pc.not_equal(dom.slice(1), dom.slice(0, len(dom) - 1))
+            cuts = np.flatnonzero(change.to_numpy(zero_copy_only=False)) + 1
+            if len(cuts) >= batch_domains:
+                cut = int(cuts[batch_domains - 1])
+                while cut:
+                    yield flush(table.slice(0, cut))
+                    produced = True
+                    table = table.slice(cut)
+                    cuts = cuts[cuts > cut] - cut
+                    cut = int(cuts[batch_domains - 1]) if len(cuts) >= batch_domains else 0
+            pending = [table]
+            pending_rows = len(table)
+        if pending_rows:
+            yield flush(pa.concat_tables(pending))
+            produced = True
+    except (pa.ArrowInvalid, pa.ArrowTypeError, OSError, EOFError, zlib.error) as exc:
+        if exact:
+            read_trace(path)  # raises the plain reader's message (file:line: problem)
+        what = "cannot read" if isinstance(exc, OSError) else "not a readable CSV trace"
+        raise TraceError(f"{where}: {what}: {_one_line(exc)}") from exc
+    if not produced:
+        raise TraceError(f"{where}: no data rows after the header")
+
+
+def _to_batch(where: str, table: pa.Table, first_row: int, exact: bool, path: Path) -> Batch:
+    dom = pc.utf8_trim_whitespace(table.column("domain").combine_chunks())
+    enc = pc.dictionary_encode(dom)
+    codes = enc.indices.to_numpy(zero_copy_only=False).astype(np.int64)
+    names = tuple(enc.dictionary.to_pylist())
+
+    def floats(name: str) -> np.ndarray | None:
+        if name not in table.column_names:
+            return None
+        col = table.column(name).combine_chunks()
+        return col.to_numpy(zero_copy_only=False).astype(np.float64)  # null -> NaN
+
+    time_s, usage = floats("time"), floats("usage")
+    assert time_s is not None and usage is not None
+    batch = Batch(where, time_s, codes, names, usage, floats("usage_max"), floats("usage_std"))
+    problem = _first_problem(batch, dom, table)
+    if problem is not None:
+        if exact:
+            read_trace(path)  # the plain reader tells it with its line (same message)
+        row, text = problem
+        raise TraceError(f"{where}: row {first_row + row + 1}: {text}")
+    return batch
+
+
+def _first_problem(batch: Batch, dom: pa.Array, table: pa.Table) -> tuple[int, str] | None:
+    """(row, problem) for the first bad row of the batch, as trace.py words it."""
+    found: list[tuple[int, str]] = []
+
+    def first(mask: np.ndarray, text: object) -> None:
+        hits = np.flatnonzero(mask)
+        if len(hits):
+            i = int(hits[0])
+            found.append((i, text(i) if callable(text) else str(text)))
+
+    empty = pc.equal(pc.utf8_length(dom), 0).to_numpy(zero_copy_only=False)
+    first(empty, "empty domain name")
+    printable = pc.utf8_is_printable(dom).to_numpy(zero_copy_only=False)
+    names = batch.names
+    first(
+        ~printable & ~empty,
+        lambda i: f"domain name {names[batch.codes[i]]!r} has a control character",
+    )
+    t, u = batch.time_s, batch.usage_pct
+    max_pct = plain.MAX_USAGE_PCT  # read at run time (a test lifts it)
+    first(~np.isfinite(t), "time is not a finite number")
+    first(~np.isfinite(u), "usage is not a finite number")
+    with np.errstate(invalid="ignore"):
+        first(u < 0, lambda i: f"negative usage {u[i]:g}")
+        first(
+            u > max_pct,
+            lambda i: (
+                f"usage {u[i]:g} above {max_pct:g} (percent of one pCPU: 100 x 4096 vCPUs, + 10 %)"
+            ),
+        )
+    for name, col in (("usage_max", batch.usage_max), ("usage_std", batch.usage_std)):
+        if col is not None:  # optional columns: NaN (empty) where unknown, else in range
+            with np.errstate(invalid="ignore"):
+                first(
+                    (col < 0) | (col > max_pct) | np.isinf(col),
+                    lambda i, c=col, n=name: f"{n} {c[i]:g} out of [0, {max_pct:g}]",
+                )
+    order = np.argsort(batch.codes, kind="stable")  # by domain, then input order
+    same = batch.codes[order][1:] == batch.codes[order][:-1]
+    with np.errstate(invalid="ignore"):
+        back = same & ~(t[order][1:] > t[order][:-1])
+    hits = np.flatnonzero(back)
+    if len(hits):
+        rows = order[hits + 1]
+        i = int(rows.min())
+        j = int(order[np.flatnonzero(order == i)[0] - 1])
+        found.append(
+            (
+                i,
+                f"time {t[i]:g} for domain {names[batch.codes[i]]!r} is not after its "
+                f"previous row ({t[j]:g}); rows of a domain must be in time order",
+            )
+        )
+    return min(found) if found else None
+
+
+def _one_line(exc: BaseException) -> str:
+    return " ".join(str(exc).split())[:300]
