@@ -164,3 +164,47 @@ def test_optional_columns_reach_the_bank(tmp_path, monkeypatch):
     assert [m.tolist()[0] for m, _ in seen][:1] == [9.0] and np.isnan(seen[1][1][0])
     back = Batch.from_trace(trace).to_trace()
     assert back.domain == trace.domain and back.usage_max.tolist()[0] == 9.0
+
+
+def test_copied_slots_replay_as_added_slots(tmp_path, monkeypatch):
+    """engine._copies (one add, then copies of its row) gives what add() per domain gives."""
+    import viresad.fleet.engine as engine
+
+    src = _fleet_like(tmp_path, n_domains=12)
+    copied = replay_local(src, ALL, params, out=tmp_path / "a.csv")
+    monkeypatch.setattr(engine, "COPY_SLOTS", False)
+    added = replay_local(src, ALL, params, out=tmp_path / "b.csv")
+    assert (tmp_path / "a.csv").read_bytes() == (tmp_path / "b.csv").read_bytes()
+    assert copied.summaries == added.summaries
+
+
+def test_generator_is_seeded_and_planetlab_like(tmp_path):
+    from viresad.fleet.generate import main as generate
+
+    for d in ("a", "b"):
+        assert (
+            generate(
+                [
+                    "--domains",
+                    "30",
+                    "--intervals",
+                    "288",
+                    "--seed",
+                    "4",
+                    "--part-domains",
+                    "16",
+                    "--out",
+                    str(tmp_path / d),
+                ]
+            )
+            == 0
+        )
+    parts = sorted((tmp_path / "a").iterdir())
+    assert [p.name for p in parts] == ["part-00000.parquet", "part-00001.parquet"]
+    a, b = pq.read_table(tmp_path / "a"), pq.read_table(tmp_path / "b")
+    assert a.equals(b)
+    usage = np.asarray(a.column("usage")).reshape(30, 288)
+    assert usage.min() >= 0 and usage.max() <= 100 and (usage == np.rint(usage)).all()
+    assert 2 < np.median(usage.mean(axis=1)) < 30  # mostly low, as PlanetLab's VMs
+    result = replay_local(tmp_path / "a", ["kalman"], params, batch_domains=5)
+    assert result.domains == 30 and result.summaries[0].intervals == 30 * 288

@@ -39,21 +39,63 @@ def replay_batch(
 
 
 def _slots(bank: SisoBank, names: Sequence[str], params_for: ParamsFor, filter_name: str):
-    # params_for usually hands out one object for every domain: replace() it once
-    made: dict[int, tuple[FilterParams, FilterParams]] = {}
-    slots = np.empty(len(names), dtype=np.int64)
+    """A slot per domain. Domains sharing one FilterParams object (the usual case: no
+    per-domain config) get copies of one freshly added slot: SisoBank.add is Python per
+    domain (~20 us: 20 s at 1,000,000 domains). The copy is checked against add() by
+    tests/unit/test_fleet.py (same results)."""
+    made: dict[int, tuple[FilterParams, FilterParams, list[int]]] = {}
     for i, name in enumerate(names):
         p = params_for(name)
         entry = made.get(id(p))
         if entry is None or entry[0] is not p:
-            entry = made[id(p)] = (p, replace(p, filter=filter_name))
-        slots[i] = bank.add(entry[1])
+            entry = made[id(p)] = (p, replace(p, filter=filter_name), [])
+        entry[2].append(i)
+    slots = np.empty(len(names), dtype=np.int64)
+    for _, q, members in made.values():
+        first = bank.add(q)
+        slots[members[0]] = first
+        if len(members) > 1:
+            slots[members[1:]] = _copies(bank, first, len(members) - 1, q)
     return slots
+
+
+def _copies(bank: SisoBank, slot: int, n: int, params: FilterParams) -> np.ndarray:
+    """n more slots in the state `slot` has just after add(params): its row of every
+    per-slot array, copied (the bank was made with capacity for every domain)."""
+    start = bank._size
+    end = start + n
+    if not COPY_SLOTS or bank._free or end > bank.capacity:
+        return np.array([bank.add(params) for _ in range(n)], dtype=np.int64)
+    arrays = [v for v in vars(bank).values() if isinstance(v, np.ndarray)]
+    for arr in [*arrays, *bank.par.values()]:
+        if arr.shape[:1] == (bank.capacity,):
+            arr[start:end] = arr[slot]
+    bank._size = end
+    return np.arange(start, end, dtype=np.int64)
+
+
+COPY_SLOTS = True  # False: add() every slot (the reference the tests compare with)
+
+
+def _grid(batch: Batch) -> int:
+    """K when the batch is D domains x the same K times, one domain after another (as
+    PlanetLab's files and the generator write them), else 0."""
+    n, d = len(batch), len(batch.names)
+    if d == 0 or n % d:
+        return 0
+    k = n // d
+    t = batch.time_s.reshape(d, k)
+    if not (batch.codes.reshape(d, k) == np.arange(d)[:, None]).all():
+        return 0
+    return k if (t == t[0]).all() else 0
 
 
 def _siso(batch: Batch, filter_name: str, params_for: ParamsFor) -> ReplayRun:
     bank = SisoBank(capacity=len(batch.names))
     slot_of = _slots(bank, batch.names, params_for, filter_name)
+    k = _grid(batch)
+    if k:
+        return _siso_grid(batch, filter_name, bank, slot_of, k)
     n = len(batch)
     prediction, allocation, in_force = np.empty(n), np.empty(n), np.empty(n)
     order = np.argsort(batch.time_s, kind="stable")
@@ -72,6 +114,27 @@ def _siso(batch: Batch, filter_name: str, params_for: ParamsFor) -> ReplayRun:
         allocation[idx] = step.allocation
         in_force[idx] = step.allocation_in_force
     return ReplayRun(filter_name, prediction, allocation, in_force)
+
+
+def _siso_grid(
+    batch: Batch, filter_name: str, bank: SisoBank, slots: np.ndarray, k: int
+) -> ReplayRun:
+    """The same steps on a D x K grid: interval j is column j (transposed once, so each
+    step reads and writes contiguous rows instead of scattering)."""
+    d = len(batch.names)
+    cols = lambda a: None if a is None else np.ascontiguousarray(a.reshape(d, k).T)  # noqa: E731
+    usage, umax, ustd = cols(batch.usage_pct), cols(batch.usage_max), cols(batch.usage_std)
+    out = np.empty((3, k, d))
+    for j in range(k):
+        step = bank.step(
+            slots,
+            usage[j],
+            usage_max=None if umax is None else umax[j],
+            usage_std=None if ustd is None else ustd[j],
+        )
+        out[0, j], out[1, j], out[2, j] = step.prediction, step.allocation, step.allocation_in_force
+    back = [np.ascontiguousarray(out[i].T).reshape(-1) for i in range(3)]
+    return ReplayRun(filter_name, back[0], back[1], back[2])
 
 
 def _oracle(batch: Batch, params_for: ParamsFor) -> ReplayRun:

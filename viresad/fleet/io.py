@@ -241,12 +241,114 @@ def _parquet_chunks(path: Path, part: Path | None) -> Iterator[pa.RecordBatch]:
         for batch in dataset.to_batches(columns=wanted, batch_size=1 << 20):
             arrays = []
             for name, col in zip(wanted, batch.columns, strict=True):
-                if pa.types.is_dictionary(col.type):
-                    col = col.dictionary_decode()
-                arrays.append(col.cast(_TYPES[name]))
+                if name == "domain":  # a dictionary stays one (the checks read its values)
+                    if not pa.types.is_dictionary(col.type):
+                        col = col.cast(pa.string())
+                elif pa.types.is_dictionary(col.type):
+                    col = col.dictionary_decode().cast(_TYPES[name])
+                else:
+                    col = col.cast(_TYPES[name])
+                arrays.append(col)
             yield pa.RecordBatch.from_arrays(arrays, names=wanted)
     except (pa.ArrowInvalid, pa.ArrowTypeError, pa.ArrowNotImplementedError) as exc:
         raise TraceError(f"{where}: not a readable Parquet trace: {_one_line(exc)}") from exc
+
+
+class _Pending:
+    """Rows read but not yet handed out: numpy columns, the domain as a code into names."""
+
+    def __init__(self) -> None:
+        self.cols: dict[str, list[np.ndarray]] = {}
+        self.codes: list[np.ndarray] = []
+        self.names: list[str] = []
+        self.index: dict[str, int] = {}
+        self.rows = 0
+
+    def add(self, where: str, chunk: pa.RecordBatch, first_row: int) -> None:
+        dom = chunk.column("domain")
+        enc = dom if pa.types.is_dictionary(dom.type) else pc.dictionary_encode(dom)
+        idx = enc.indices.to_numpy(zero_copy_only=False)
+        values = enc.dictionary.to_pylist()
+        # the plain reader's checks of a name, on each distinct value only
+        for i, raw in enumerate(values):
+            name = raw.strip()
+            problem = (
+                "empty domain name"
+                if not name
+                else f"domain name {name!r} has a control character"
+                if not name.isprintable()
+                else None
+            )
+            if problem is not None:
+                hits = np.flatnonzero(idx == i)
+                if len(hits):
+                    raise _RowProblem(first_row + self.rows + int(hits[0]), problem)
+        mapping = np.fromiter(
+            (self.index.setdefault(v.strip(), len(self.index)) for v in values),
+            np.int64,
+            len(values),
+        )
+        if len(self.index) > len(self.names):
+            self.names.extend(list(self.index)[len(self.names) :])
+        self.codes.append(mapping[idx])
+        for name in chunk.column_names:
+            if name != "domain":
+                col = chunk.column(name).to_numpy(zero_copy_only=False)  # null -> NaN
+                self.cols.setdefault(name, []).append(col.astype(np.float64, copy=False))
+        self.rows += chunk.num_rows
+
+    def boundaries(self) -> np.ndarray:
+        codes = self._join()
+        return np.flatnonzero(codes[1:] != codes[:-1]) + 1
+
+    def _join(self) -> np.ndarray:
+        if len(self.codes) > 1:
+            self.codes = [np.concatenate(self.codes)]
+            self.cols = {k: [np.concatenate(v)] for k, v in self.cols.items()}
+        return self.codes[0]
+
+    def take(self, where: str, cut: int | None) -> Batch:
+        """The first `cut` rows (None: all) as a Batch; the rest stays pending."""
+        codes = self._join()
+        cols = {k: v[0] for k, v in self.cols.items()}
+        end = len(codes) if cut is None else cut
+        head = codes[:end]
+        used, local = _compact(head, len(self.names))
+        names = tuple(self.names[i] for i in used)
+        batch = Batch(
+            where,
+            cols["time"][:end],
+            local.astype(np.int64),
+            names,
+            cols["usage"][:end],
+            cols["usage_max"][:end] if "usage_max" in cols else None,
+            cols["usage_std"][:end] if "usage_std" in cols else None,
+        )
+        rest = codes[end:]
+        if len(rest):
+            keep, rest_local = _compact(rest, len(self.names))
+            self.names = [self.names[i] for i in keep]
+            self.index = {n: i for i, n in enumerate(self.names)}
+            self.codes = [rest_local.astype(np.int64)]
+            self.cols = {k: [v[end:]] for k, v in cols.items()}
+        else:
+            self.__init__()
+        self.rows = len(rest)
+        return batch
+
+
+def _compact(codes: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """(the codes used, in order; each row's index among them), without sorting."""
+    present = np.bincount(codes, minlength=n) > 0
+    used = np.flatnonzero(present)
+    remap = np.cumsum(present) - 1
+    return used, remap[codes]
+
+
+class _RowProblem(Exception):
+    def __init__(self, row: int, text: str) -> None:
+        super().__init__(text)
+        self.row, self.text = row, text
 
 
 def _batches(
@@ -257,15 +359,17 @@ def _batches(
     exact: bool,
 ) -> Iterator[Batch]:
     """Cut the stream of Arrow chunks into batches of whole domains and check each."""
-    pending: list[pa.Table] = []
-    pending_rows = 0
+    pending = _Pending()
     first_row = 0  # data row (0-based) of the first pending row
     done: set[str] = set()
     produced = False
 
-    def flush(table: pa.Table) -> Batch:
+    def flush(cut: int | None) -> Batch:
         nonlocal first_row
-        batch = _to_batch(where, table, first_row, exact, path)
+        batch = pending.take(where, cut)
+        problem = _first_problem(batch)
+        if problem is not None:
+            raise _RowProblem(first_row + problem[0], problem[1])
         again = done.intersection(batch.names)
         if again:
             name = sorted(again)[0]
@@ -275,35 +379,30 @@ def _batches(
                 "trace by domain, or read it at once (--batch-domains 0)"
             )
         done.update(batch.names)
-        first_row += len(table)
+        first_row += len(batch)
         return batch
 
     try:
         for chunk in chunks:
             if chunk.num_rows == 0:
                 continue
-            pending.append(pa.Table.from_batches([chunk]))
-            pending_rows += chunk.num_rows
+            pending.add(where, chunk, first_row)
             if batch_domains <= 0:
                 continue
-            table = pa.concat_tables(pending)
-            dom = table.column("domain")
             # domain boundaries: the last domain may continue in the next chunk
-            change = pc.not_equal(dom.slice(1), dom.slice(0, len(dom) - 1))
-            cuts = np.flatnonzero(change.to_numpy(zero_copy_only=False)) + 1
-            if len(cuts) >= batch_domains:
+            cuts = pending.boundaries()
+            while len(cuts) >= batch_domains:
                 cut = int(cuts[batch_domains - 1])
-                while cut:
-                    yield flush(table.slice(0, cut))
-                    produced = True
-                    table = table.slice(cut)
-                    cuts = cuts[cuts > cut] - cut
-                    cut = int(cuts[batch_domains - 1]) if len(cuts) >= batch_domains else 0
-            pending = [table]
-            pending_rows = len(table)
-        if pending_rows:
-            yield flush(pa.concat_tables(pending))
+                yield flush(cut)
+                produced = True
+                cuts = cuts[cuts > cut] - cut
+        if pending.rows:
+            yield flush(None)
             produced = True
+    except _RowProblem as problem:
+        if exact:
+            read_trace(path)  # the plain reader tells it with its line (same message)
+        raise TraceError(f"{where}: row {problem.row + 1}: {problem.text}") from None
     except (pa.ArrowInvalid, pa.ArrowTypeError, OSError, EOFError, zlib.error) as exc:
         if exact:
             read_trace(path)  # raises the plain reader's message (file:line: problem)
@@ -313,32 +412,8 @@ def _batches(
         raise TraceError(f"{where}: no data rows after the header")
 
 
-def _to_batch(where: str, table: pa.Table, first_row: int, exact: bool, path: Path) -> Batch:
-    dom = pc.utf8_trim_whitespace(table.column("domain").combine_chunks())
-    enc = pc.dictionary_encode(dom)
-    codes = enc.indices.to_numpy(zero_copy_only=False).astype(np.int64)
-    names = tuple(enc.dictionary.to_pylist())
-
-    def floats(name: str) -> np.ndarray | None:
-        if name not in table.column_names:
-            return None
-        col = table.column(name).combine_chunks()
-        return col.to_numpy(zero_copy_only=False).astype(np.float64)  # null -> NaN
-
-    time_s, usage = floats("time"), floats("usage")
-    assert time_s is not None and usage is not None
-    batch = Batch(where, time_s, codes, names, usage, floats("usage_max"), floats("usage_std"))
-    problem = _first_problem(batch, dom, table)
-    if problem is not None:
-        if exact:
-            read_trace(path)  # the plain reader tells it with its line (same message)
-        row, text = problem
-        raise TraceError(f"{where}: row {first_row + row + 1}: {text}")
-    return batch
-
-
-def _first_problem(batch: Batch, dom: pa.Array, table: pa.Table) -> tuple[int, str] | None:
-    """(row, problem) for the first bad row of the batch, as trace.py words it."""
+def _first_problem(batch: Batch) -> tuple[int, str] | None:
+    """(row, problem) for the first bad number of the batch, as trace.py words it."""
     found: list[tuple[int, str]] = []
 
     def first(mask: np.ndarray, text: object) -> None:
@@ -347,26 +422,12 @@ def _first_problem(batch: Batch, dom: pa.Array, table: pa.Table) -> tuple[int, s
             i = int(hits[0])
             found.append((i, text(i) if callable(text) else str(text)))
 
-    empty = pc.equal(pc.utf8_length(dom), 0).to_numpy(zero_copy_only=False)
-    first(empty, "empty domain name")
-    printable = pc.utf8_is_printable(dom).to_numpy(zero_copy_only=False)
     names = batch.names
-    first(
-        ~printable & ~empty,
-        lambda i: f"domain name {names[batch.codes[i]]!r} has a control character",
-    )
     t, u = batch.time_s, batch.usage_pct
     max_pct = plain.MAX_USAGE_PCT  # read at run time (a test lifts it)
     first(~np.isfinite(t), "time is not a finite number")
-    first(~np.isfinite(u), "usage is not a finite number")
     with np.errstate(invalid="ignore"):
-        first(u < 0, lambda i: f"negative usage {u[i]:g}")
-        first(
-            u > max_pct,
-            lambda i: (
-                f"usage {u[i]:g} above {max_pct:g} (percent of one pCPU: 100 x 4096 vCPUs, + 10 %)"
-            ),
-        )
+        first(~(np.isfinite(u) & (u >= 0) & (u <= max_pct)), lambda i: _usage_problem(u[i]))
     for name, col in (("usage_max", batch.usage_max), ("usage_std", batch.usage_std)):
         if col is not None:  # optional columns: NaN (empty) where unknown, else in range
             with np.errstate(invalid="ignore"):
@@ -374,23 +435,41 @@ def _first_problem(batch: Batch, dom: pa.Array, table: pa.Table) -> tuple[int, s
                     (col < 0) | (col > max_pct) | np.isinf(col),
                     lambda i, c=col, n=name: f"{n} {c[i]:g} out of [0, {max_pct:g}]",
                 )
-    order = np.argsort(batch.codes, kind="stable")  # by domain, then input order
-    same = batch.codes[order][1:] == batch.codes[order][:-1]
-    with np.errstate(invalid="ignore"):
-        back = same & ~(t[order][1:] > t[order][:-1])
+    codes = batch.codes
+    same = codes[1:] == codes[:-1]
+    if len(names) == 1 + int(np.count_nonzero(~same)):  # each domain's rows in one run
+        order = None
+        with np.errstate(invalid="ignore"):
+            back = same & ~(t[1:] > t[:-1])
+    else:
+        order = np.argsort(codes, kind="stable")  # by domain, then input order
+        same = codes[order][1:] == codes[order][:-1]
+        with np.errstate(invalid="ignore"):
+            back = same & ~(t[order][1:] > t[order][:-1])
     hits = np.flatnonzero(back)
     if len(hits):
-        rows = order[hits + 1]
+        rows = hits + 1 if order is None else order[hits + 1]
         i = int(rows.min())
-        j = int(order[np.flatnonzero(order == i)[0] - 1])
+        k = int(np.flatnonzero(rows == i)[0])
+        j = int(hits[k] if order is None else order[hits[k]])
         found.append(
             (
                 i,
-                f"time {t[i]:g} for domain {names[batch.codes[i]]!r} is not after its "
+                f"time {t[i]:g} for domain {names[codes[i]]!r} is not after its "
                 f"previous row ({t[j]:g}); rows of a domain must be in time order",
             )
         )
     return min(found) if found else None
+
+
+def _usage_problem(u: float) -> str:
+    if not np.isfinite(u):
+        return "usage is not a finite number"
+    if u < 0:
+        return f"negative usage {u:g}"
+    return (
+        f"usage {u:g} above {plain.MAX_USAGE_PCT:g} (percent of one pCPU: 100 x 4096 vCPUs, + 10 %)"
+    )
 
 
 def _one_line(exc: BaseException) -> str:
