@@ -7,6 +7,7 @@ import pytest
 
 from viresad.cli import main
 from viresad.lab.experiment import parse_sweep, run_controller
+from viresad.lab.reproduction import paper_params
 from viresad.lab.results import SLO_S, slo_obedience, summarize
 from viresad.params import FilterParams
 
@@ -22,7 +23,7 @@ def test_same_seed_same_table_other_seed_differs(capsys):
 
 
 def test_static_oracle_and_filters_order():
-    p = FilterParams()
+    p = paper_params()
     _, static = run_controller("static", "wl1", 1, p)
     _, oracle = run_controller("oracle", "wl1", 1, p)
     _, kalman = run_controller("kalman", "wl1", 1, p)

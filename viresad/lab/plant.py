@@ -12,7 +12,7 @@ from __future__ import annotations
 import functools
 import math
 import random
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 from prometheus_client.registry import Collector
@@ -78,14 +78,14 @@ class Tier:
 # Calibration (docs/research.md, "The simulated host"; tests/unit/test_plant.py): cpu_s
 # from the paper's WL1 table (CR 34,044 in 250 s = 136 req/s at 62.8 % web and 17.3 % db
 # usage: 4.6 ms and 1.27 ms), raised 6 % so that with base_rt_s the knee (mRT = 0.5 s with
-# 100 % allocation, Fig. 3) falls at ~1,365 static clients; WORK_CV2 (squared coefficient
+# 100 % allocation, Fig. 3) falls at ~1,370 static clients; WORK_CV2 (squared coefficient
 # of variation of one request's CPU time) gives a 5-s usage-difference std inside the
 # 4-7 points of the authors' uncapped traces (docs/experiment/calibration.png).
-TIERS_MODEL = (Tier("web", 0.0049, 0.030), Tier("db", 0.00132, 0.008))
+TIERS_MODEL = (Tier("web", 0.0049, 0.032), Tier("db", 0.00132, 0.008))
 WORK_CV2 = 1.0
 RHO_MAX = 0.97  # the 1 / (1 - rho) stretch is bounded here: past it the queue term rules
 NOISE_BLOCK = 256  # seconds per counter-based block of normals
-N_NORMALS = 3  # per second: arrivals, web work, db work
+N_NORMALS = 2  # per second: web work, db work
 
 
 @dataclass(frozen=True)
@@ -100,9 +100,14 @@ class PlantConfig:
 
 @dataclass
 class _State:
-    k: int = 0  # seconds simulated since start
-    queue: list[float] = field(default_factory=list)  # requests waiting per tier
-    in_service: float = 0.0  # requests being served (Little: throughput x base RT)
+    k: int  # seconds simulated since start
+    queue: list[float]  # requests waiting per tier
+    wake_s: np.ndarray  # per client: when it sends its next request (inf: not a client now)
+    cursor: np.ndarray  # per client: its position in the transition walk (think model)
+    active: int = 0  # clients 0..active-1 take part
+
+    def copy(self) -> _State:
+        return _State(self.k, list(self.queue), self.wake_s.copy(), self.cursor.copy(), self.active)
 
 
 @dataclass(frozen=True)
@@ -120,21 +125,23 @@ class Second:
 class PlantBackend:
     """The closed-loop two-tier host behind the Backend protocol (virtual clock).
 
-    Per simulated second: N(t) clients (the workload's schedule); those not waiting for a
-    response think, and issue thinking / Z requests a second (Z the workload's mean think
-    time; the count is Poisson-distributed, normal approximation). A request needs CPU at
-    the web tier, then at the db tier; the second's requests at a tier cost
-    `cpu_s` x f each, f a mean-one factor with variance WORK_CV2 / n (n requests of
-    independent size). A tier serves at most cap / (cpu_s f) requests a second; the rest
-    wait in its queue (FIFO, carried to the next second). A request's response time is the
-    sum over tiers of base_rt_s / (1 - rho) (rho the second's utilisation of the cap,
-    bounded at RHO_MAX) plus the tier's queue ahead of it / its service rate. Requests in
-    the queues or in service are clients not thinking: that is the closed loop, a slow
-    tier lowers the request rate.
+    Per simulated second k: the first N(t) clients of the workload's schedule take part
+    (a client added starts with a think, as the testbed's do; one removed sends no more).
+    Each client sends a request when its think ends; the second's requests need CPU at the
+    web tier, then at the db tier, `cpu_s` x f each, f a mean-one factor with variance
+    WORK_CV2 / n (n requests of independent size). A tier serves at most cap / (cpu_s f)
+    requests a second; the rest wait in its queue (FIFO, carried to the next second). The
+    second's response time is the sum over tiers of base_rt_s / (1 - rho) (rho the
+    second's utilisation of the cap, bounded at RHO_MAX) plus the tier's queue ahead / its
+    service rate. A client thinks again only once answered (its next request at send time
+    + the response time x a mean-one exponential factor + its next think): that is the
+    closed loop, a slow tier lowers the request rate. Think times: the workload's model
+    (module docstring), WL2's from one transition walk read by each client from its own
+    seeded place.
 
-    Deterministic per seed; the randomness of second k comes from a Generator seeded with
-    (seed, k // NOISE_BLOCK), so the oracle's look-ahead (`uncapped_usage_pct`) sees the
-    same draws the run will.
+    Deterministic per seed: the work factors come from Generators seeded with (seed,
+    k // NOISE_BLOCK), the think times of second k from one seeded with (seed, 1, k), so
+    the oracle's look-ahead (`uncapped_usage_pct`) sees the draws the run will.
     """
 
     name = "plant"
@@ -154,7 +161,15 @@ class PlantBackend:
         )
         self.cap = [0] * len(self.tiers)  # 0 = uncapped
         self.record: list[Second] = []
-        self._state = _State(queue=[0.0] * len(self.tiers))
+        wl = self.workload
+        most = config.static_clients if config.static_clients is not None else None
+        most = most if most is not None else wl.base_clients + max(wl.step_clients, 0)
+        self._pool = np.zeros(1)
+        if wl.think_model == "transition":  # scaled when think_s is set otherwise
+            self._pool = _wait_pool() * (self.think_s / transition_mean_think_s())
+        rng = np.random.default_rng([*self._seed_words(), 2])
+        cursor = rng.integers(0, len(self._pool), most)  # each client's place in the walk
+        self._state = _State(0, [0.0] * len(self.tiers), np.full(most, math.inf), cursor)
         self._blocks: dict[int, np.ndarray] = {}
         self._t0 = 0.0
         self._started = False
@@ -203,11 +218,22 @@ class PlantBackend:
             return float(self.config.static_clients)
         return float(self.workload.clients(np.asarray(t_s)))
 
+    def _seed_words(self) -> tuple[int, int]:
+        return abs(self.config.seed), int(self.config.seed < 0)
+
+    def _thinks(self, state: _State, who: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """The next think time of each client in `who` (the workload's think model)."""
+        if self.workload.think_model == "transition":
+            out = self._pool[state.cursor[who] % len(self._pool)]
+            state.cursor[who] += 1
+            return out
+        return np.minimum(rng.exponential(self.think_s, len(who)), self.workload.think_max_s)
+
     def _normals(self, k: int) -> np.ndarray:
         b = k // NOISE_BLOCK
         block = self._blocks.get(b)
         if block is None:
-            rng = np.random.default_rng([abs(self.config.seed), int(self.config.seed < 0), b])
+            rng = np.random.default_rng([*self._seed_words(), b])
             block = rng.standard_normal((NOISE_BLOCK, N_NORMALS))
             self._blocks = {b: block}  # one block at a time: a run only moves forward
         return block[k - b * NOISE_BLOCK]
@@ -216,28 +242,35 @@ class PlantBackend:
         """Advance `state` by one second under the caps; returns the second's record."""
         k = state.k
         z = self._normals(k)
-        n = self.clients_at(k + 0.5)
-        waiting = sum(state.queue) + state.in_service
-        thinking = max(n - waiting, 0.0)
-        lam = thinking / self.think_s
-        arrivals = max(lam + math.sqrt(lam) * z[0], 0.0)
+        rng = np.random.default_rng([*self._seed_words(), 1, k])  # this second's think times
+        n = min(round(self.clients_at(k + 0.5)), len(state.wake_s))
+        if n > state.active:  # new clients start with a think, so they do not fire at once
+            new = np.arange(state.active, n)
+            state.wake_s[new] = k + self._thinks(state, new, rng)
+        elif n < state.active:  # leaving clients send nothing more
+            state.wake_s[n : state.active] = math.inf
+        state.active = n
+        due = np.flatnonzero(state.wake_s[:n] < k + 1)
+        arrivals = float(len(due))
         flow = arrivals  # requests reaching the next tier
         rt = 0.0
-        base = 0.0
         usage = []
         for i, tier in enumerate(self.tiers):
             offered = state.queue[i] + flow
-            f = max(1.0 + math.sqrt(self.config.work_cv2 / max(offered, 1.0)) * z[1 + i], 0.05)
+            f = max(1.0 + math.sqrt(self.config.work_cv2 / max(offered, 1.0)) * z[i], 0.05)
             capacity = caps_pct[i] / 100.0 / (tier.cpu_s * f)  # requests this second
             done = min(offered, capacity)
             state.queue[i] = offered - done
             rho = min(done / capacity, RHO_MAX) if capacity > 0 else RHO_MAX
             stretch = tier.base_rt_s / (1.0 - rho)
             rt += stretch + state.queue[i] / max(capacity, 1e-9)
-            base += stretch
             usage.append(100.0 * done * tier.cpu_s * f)
             flow = done
-        state.in_service = flow * base
+        # each request of this second is answered after rt times a mean-one exponential
+        # factor (a queue's response times spread; without it, clients with WL2's fixed
+        # page waits answered in the same second stay in step), then its client thinks
+        answered = np.maximum(state.wake_s[due], k) + rt * rng.exponential(1.0, len(due))
+        state.wake_s[due] = answered + self._thinks(state, due, rng)
         state.k = k + 1
         return Second(
             self._t0 + k + 1.0, n, flow, rt, tuple(usage), tuple(float(c) for c in caps_pct)
@@ -262,7 +295,7 @@ class PlantBackend:
     def uncapped_usage_pct(self, seconds: int) -> tuple[float, ...]:
         """Mean usage per tier over the next `seconds` if every tier were uncapped from now,
         with the same random draws: the demand the oracle allocates for."""
-        state = _State(self._state.k, list(self._state.queue), self._state.in_service)
+        state = self._state.copy()
         limits = [100.0 * t.vcpus for t in self.tiers]
         total = [0.0] * len(self.tiers)
         for _ in range(seconds):
