@@ -24,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
+from viresad.clock import ManualClock
 from viresad.lab.experiment import knee_clients, run_controller, run_table, uses_group
 from viresad.lab.plant import PlantBackend, PlantConfig
 from viresad.lab.results import Summary, plot_curves, plot_summary
@@ -151,19 +152,13 @@ def markdown_tables(cells: dict[Cell, list[Summary]]) -> str:
 
 def usage_noise(seed: int = 1, clients: int = 1000, seconds: int = 1000) -> float:
     """Std of the 5-s usage differences of the uncapped web tier at static clients."""
-    plant = PlantBackend(PlantConfig(seed=seed, static_clients=clients), _clock())
+    plant = PlantBackend(PlantConfig(seed=seed, static_clients=clients), ManualClock())
     plant.start()
     for _ in range(seconds):
         plant.step_second()
     web = np.array([s.usage_pct[0] for s in plant.record[50:]])
     five = web[: len(web) // 5 * 5].reshape(-1, 5).mean(axis=1)
     return float(np.diff(five).std())
-
-
-def _clock():
-    from viresad.clock import ManualClock
-
-    return ManualClock()
 
 
 def figures(out: Path, cells: dict[Cell, list[Summary]], seeds: Sequence[int]) -> list[str]:
@@ -265,7 +260,9 @@ def figures(out: Path, cells: dict[Cell, list[Summary]], seeds: Sequence[int]) -
     return notes
 
 
-def _write_curve(path: Path, name: str, curve, seeds: Sequence[int]) -> None:
+def _write_curve(
+    path: Path, name: str, curve: list[tuple[float, list[float]]], seeds: Sequence[int]
+) -> None:
     with open(path, "w", newline="", encoding="utf-8") as fh:
         w = csv.writer(fh)
         w.writerow([name, "seed", "mean_mrt_s"])

@@ -30,6 +30,8 @@ import math
 from collections.abc import Iterable, Iterator
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from types import ModuleType
+from typing import Any
 
 import numpy as np
 
@@ -148,7 +150,7 @@ def write_outputs(
     plot(out / f"{controller}.png", controller, runs, title)
 
 
-def _pyplot():
+def _pyplot() -> ModuleType | None:
     try:
         import matplotlib
 
@@ -159,7 +161,7 @@ def _pyplot():
     return plt
 
 
-def _shade_steps(ax, t: np.ndarray, clients: np.ndarray) -> None:
+def _shade_steps(ax: Any, t: np.ndarray, clients: np.ndarray) -> None:
     """Shade the intervals with more clients than the run's fewest (the +500 phases)."""
     if not np.isfinite(clients).any():
         return
