@@ -72,6 +72,30 @@ def _parser() -> argparse.ArgumentParser:
     rp.add_argument("--format", choices=("text", "json"), default="text")
     _add_fleet_flags(rp)  # viresad/fleet/cli.py
 
+    fr = sub.add_parser(
+        "frontier",
+        allow_abbrev=False,
+        help="each filter's slack/shortfall frontier over its knob, per trace (offline)",
+    )
+    fr.add_argument("trace", metavar="TRACE", nargs="+", help="as for replay")
+    fr.add_argument(
+        "--filters",
+        default="kalman,hinf,mcckf,last,adaptive,oracle",
+        metavar="F1,F2,...",
+        help=f"comma-separated: {', '.join((*FILTERS, ORACLE))}",
+    )
+    fr.add_argument(
+        "--knob",
+        metavar="c=LO:HI:STEP|target=LO:HI[:STEP]",
+        help="the sweep (default c=0.5:0.95:0.05; adaptive: target=0.005:0.2, 10 log steps)",
+    )
+    fr.add_argument("--out", metavar="DIR", required=True, help="CSV, JSON, PNGs, summary.txt")
+    fr.add_argument("--config", dest="replay_config", metavar="FILE", help="as for replay")
+    fr.add_argument("--format", choices=("text", "json"), default="text")
+    _add_param_flags(fr, "every domain's value")
+    _add_fleet_flags(fr)
+    fr.set_defaults(group=[], compare=None)
+
     ex = sub.add_parser(
         "experiment",
         allow_abbrev=False,
@@ -263,6 +287,17 @@ def _run_replay(args: argparse.Namespace) -> int:
     return 0
 
 
+def _run_frontier(args: argparse.Namespace) -> int:
+    from viresad.fleet.cli import run_frontier
+
+    config = load(args.replay_config) if args.replay_config else Config()
+    args.compare = args.filters
+    filters, plan = _replay_plan(args, config)
+    if plan.groups:
+        raise UsageError("frontier: MIMO groups (from --config) are not swept; replay them")
+    return run_frontier(args, filters, plan)
+
+
 def _run_experiment(args: argparse.Namespace) -> int:
     from pathlib import Path
 
@@ -419,6 +454,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             return _run_replay(args)
         if args.command == "experiment":
             return _run_experiment(args)
+        if args.command == "frontier":
+            return _run_frontier(args)
         if not args.config:
             _parser().error("--config FILE is required to run the daemon (see config/demo.yaml)")
         config = load(args.config)

@@ -112,3 +112,53 @@ def run_replay(args: argparse.Namespace, filters: list[str], plan: Config) -> in
     else:
         print("\n\n".join(format_table(r.path, r.summaries) for r in results))
     return 0
+
+
+def run_frontier(args: argparse.Namespace, filters: list[str], plan: Config) -> int:
+    require_arrow("viresad frontier")
+    from viresad.fleet.frontier import (
+        check_knob,
+        compare,
+        format_summary,
+        knob_for,
+        parse_knob,
+        write_outputs,
+    )
+    from viresad.fleet.run import check_input, frontier_local
+
+    given = parse_knob(args.knob) if args.knob else None
+    knobs = {f: knob_for(f, given) for f in filters}
+    for f in filters:
+        check_knob(f, knobs[f], plan.controller)
+        for d, p in plan.domains.items():
+            try:
+                check_knob(f, knobs[f], p)
+            except TraceError as exc:
+                raise TraceError(f"domain {d}: {exc}") from None
+    pts, docs = [], {}
+    for trace in args.trace:
+        check_input(trace)
+        if args.engine == "dask":
+            from viresad.fleet.dask_engine import frontier_dask
+
+            mine = frontier_dask(
+                trace,
+                filters,
+                plan.params_for,
+                knobs,
+                args.scheduler,
+                args.workers,
+                args.batch_domains,
+            )
+        else:
+            mine = frontier_local(trace, filters, plan.params_for, knobs, args.batch_domains)
+        pts += mine
+        docs[str(Path(trace))] = compare(mine)
+    traces = list(docs)
+    write_outputs(Path(args.out), traces, pts, docs)
+    if args.format == "json":
+        print(json.dumps(docs, indent=2))
+    else:
+        print("\n\n".join(format_summary(t, docs[t]) for t in traces))
+        print(f"\nwritten: {args.out}/frontier.csv, frontier.json, summary.txt and a PNG per trace")
+    return 0

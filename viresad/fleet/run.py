@@ -68,16 +68,7 @@ def run_part(
 
 
 def finish(path: str, filters: Sequence[str], parts: Sequence[PartResult]) -> FleetResult:
-    seen: set[str] = set()
-    total = 0
-    for p in parts:
-        seen.update(p.names)
-        total += len(p.names)
-    if total != len(seen):
-        raise TraceError(
-            f"{path}: a domain has rows in two parts (partitioned by time?): replay the parts "
-            "together with --batch-domains 0 (local engine), or partition by domain"
-        )
+    total = finish_names(path, parts)
     summaries, deficits = [], []
     for f in filters:
         s, d = combine(f, [x for p in parts for x in p.sums[f]])
@@ -134,3 +125,67 @@ def check_input(path: str | Path) -> None:
         raise TraceError(f"{p}: cannot open: No such file or directory")
     if p.is_dir() and not is_parquet(p):
         raise TraceError(f"{p}: is a directory, not a regular file")
+
+
+def frontier_part(
+    batches: Iterator[Batch],
+    filters: Sequence[str],
+    params_for: ParamsFor,
+    knobs: dict,
+    tick: Callable[[int], None] | None = None,
+) -> PartResult:
+    """The frontier's batch function: per filter, per batch, the Sums of every knob value."""
+    from viresad.fleet.frontier import frontier_batch
+
+    result = PartResult({f: [] for f in filters})
+    for batch in batches:
+        for f in filters:
+            result.sums[f].append(frontier_batch(batch, f, params_for, knobs[f]))
+        result.names.extend(batch.names)
+        if tick is not None:
+            tick(len(batch.names))
+    return result
+
+
+def frontier_local(
+    path: str | Path,
+    filters: Sequence[str],
+    params_for: ParamsFor,
+    knobs: dict,
+    batch_domains: int | None = None,
+) -> list:
+    """The frontier points of one trace (viresad.fleet.frontier.Point), filter by filter."""
+    from viresad.fleet.frontier import points
+
+    path = Path(path)
+    tick, close = _progress()
+    try:
+        parts = [
+            frontier_part(batches, filters, params_for, knobs, tick)
+            for _, batches in _batches_of(path, batch_domains)
+        ]
+    finally:
+        close()
+    return frontier_points(str(path), filters, knobs, parts, points)
+
+
+def frontier_points(path: str, filters, knobs, parts, points) -> list:
+    finish_names(path, parts)
+    out = []
+    for f in filters:
+        out += points(path, f, knobs[f], [b for p in parts for b in p.sums[f]])
+    return out
+
+
+def finish_names(path: str, parts: Sequence[PartResult]) -> int:
+    seen: set[str] = set()
+    total = 0
+    for p in parts:
+        seen.update(p.names)
+        total += len(p.names)
+    if total != len(seen):
+        raise TraceError(
+            f"{path}: a domain has rows in two parts (partitioned by time?): replay the parts "
+            "together with --batch-domains 0 (local engine), or partition by domain"
+        )
+    return total
