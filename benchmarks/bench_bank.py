@@ -13,6 +13,7 @@ import os
 import subprocess
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -35,6 +36,20 @@ def bench_bank(kind: str, n: int, steps: int, usage: np.ndarray) -> float:
     for k in range(steps):
         bank.step(slots, usage[k])
     return n * steps / (time.perf_counter() - t0)
+
+
+def bench_guard(kind: str, guard: str, n: int, steps: int, usage: np.ndarray) -> float:
+    """ms per bank step with the caps in force and the 1-s spread known (the daemon's call):
+    caps at usage / 0.8 of the interval before, so flat domains sit in the guard's zone."""
+    bank = SisoBank()
+    slots = np.array([bank.add(replace(p, guard=guard)) for p in domain_params(n, kind)])
+    std = np.where(np.arange(n) % 2 == 0, 0.0, 5.0)  # half flat (probed), half noisy
+    cap = np.full(n, 50.0)
+    t0 = time.perf_counter()
+    for k in range(steps):
+        step = bank.step(slots, usage[k], cap, usage_std=std)
+        cap = np.round(step.allocation)
+    return 1000.0 * (time.perf_counter() - t0) / steps
 
 
 def bench_loop(kind: str, n: int, steps: int, usage: np.ndarray) -> float:
@@ -60,6 +75,17 @@ def main() -> None:
             bank = bench_bank(kind, n, steps, usage)
             loop = bench_loop(kind, n, steps, usage)
             print(f"{kind:>7} {n:>8} {bank:>14,.0f} {loop:>14,.0f} {bank / loop:>8.1f}x")
+
+    # the saturation guard's cost (issue 14): one step of 10,000 domains, guard off vs probe
+    n, steps = 10_000, 50
+    usage = np.clip(40 + 15 * rng.standard_normal((steps, n)), 0, 200)
+    for kind in ("kalman", "mcckf", "adaptive"):
+        off = min(bench_guard(kind, "off", n, steps, usage) for _ in range(3))
+        on = min(bench_guard(kind, "probe", n, steps, usage) for _ in range(3))
+        print(
+            f"guard: {kind:>8} {n} domains, caps known: bank step {off:.2f} ms guard off, "
+            f"{on:.2f} ms guard probe ({on / off:.2f}x; best of 3)"
+        )
 
     day = Path(args.shared) / "data" / "planetlab" / "20110303.csv.gz"
     if not day.exists():

@@ -70,6 +70,9 @@ class Measured:
 
     infos: tuple[DomainInfo, ...]
     usage_pct: np.ndarray
+    # the interval's 1-s samples: their max and (population) std-dev, for the saturation guard
+    usage_max_pct: np.ndarray | None = None
+    usage_std_pct: np.ndarray | None = None
 
     @property
     def names(self) -> list[str]:
@@ -86,6 +89,8 @@ class DomainTracker:
         self._identity: dict[str, DomainInfo] = {}  # controlled name -> current instance
         self._sum: dict[str, float] = {}
         self._count: dict[str, int] = {}
+        self._sq: dict[str, float] = {}  # sum of squared samples (the std-dev)
+        self._max: dict[str, float] = {}
         self._rt_sum: dict[str, float] = {}
         self._rt_count: dict[str, int] = {}
         self._throttling: dict[DomainRef, Throttling] = {}  # latest read, current domains
@@ -118,6 +123,8 @@ class DomainTracker:
                         rejected.append(Rejected(ref, usage, reason))
                         continue
                     self._sum[ref.name] = self._sum.get(ref.name, 0.0) + usage
+                    self._sq[ref.name] = self._sq.get(ref.name, 0.0) + usage * usage
+                    self._max[ref.name] = max(self._max.get(ref.name, usage), usage)
                     self._count[ref.name] = self._count.get(ref.name, 0) + 1
                     n += 1
             for ref, rt in frame.response_time_s:
@@ -147,7 +154,7 @@ class DomainTracker:
 
     def _forget(self, name: str) -> DomainInfo:
         info = self._identity.pop(name)
-        for acc in (self._sum, self._count, self._rt_sum, self._rt_count):
+        for acc in (self._sum, self._count, self._sq, self._max, self._rt_sum, self._rt_count):
             acc.pop(name, None)
         self._throttling.pop(info.ref, None)
         return info
@@ -162,8 +169,12 @@ class DomainTracker:
 
     def measured(self) -> Measured:
         names = [n for n in self._count if n in self._identity]
-        usage = np.array([self._sum[n] / self._count[n] for n in names])
-        return Measured(tuple(self._identity[n] for n in names), usage)
+        count = np.array([self._count[n] for n in names], dtype=float)
+        usage = np.array([self._sum[n] for n in names]) / np.maximum(count, 1.0)
+        mean_sq = np.array([self._sq[n] for n in names]) / np.maximum(count, 1.0)
+        std = np.sqrt(np.maximum(mean_sq - usage * usage, 0.0))  # rounding can go below 0
+        peak = np.array([self._max[n] for n in names], dtype=float)
+        return Measured(tuple(self._identity[n] for n in names), usage, peak, std)
 
     def response_time_s(self, name: str) -> float | None:
         """The interval's mean response time (fake backend only), None without samples."""
@@ -189,5 +200,5 @@ class DomainTracker:
 
     def end_interval(self) -> None:
         """Start the next interval's accumulation (throttling counters are cumulative)."""
-        for acc in (self._sum, self._count, self._rt_sum, self._rt_count):
+        for acc in (self._sum, self._count, self._sq, self._max, self._rt_sum, self._rt_count):
             acc.clear()

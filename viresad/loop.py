@@ -14,6 +14,8 @@ import threading
 import time
 from collections.abc import Callable, Sequence
 
+import numpy as np
+
 from viresad.backends.base import Backend, BackendError, DomainInfo
 from viresad.caps import CapWriter, ExitResult
 from viresad.clock import Clock
@@ -25,6 +27,13 @@ from viresad.params import ADAPTIVE
 from viresad.state import StateStore
 
 log = logging.getLogger(__name__)
+
+
+def _ratio(values: np.ndarray | None, i: int) -> float | None:
+    """The guard's learned pinned ratio of row i, None where not learned."""
+    if values is None or not np.isfinite(values[i]):
+        return None
+    return float(values[i])
 
 
 def _filter_bank(config: Config) -> DomainBank:
@@ -124,12 +133,18 @@ class ControlLoop:
             self._caps.verify(self.config)  # caps in force read back: re-write what differs
             cap = self._caps.in_force_pct(refs)
             step = self._bank.step(
-                measured.names, measured.usage_pct, cap, self._domains.throttled_share(refs)
+                measured.names,
+                measured.usage_pct,
+                cap,
+                self._domains.throttled_share(refs),
+                usage_max=measured.usage_max_pct,
+                usage_std=measured.usage_std_pct,
             )
             infos = [self._domains.info(n) for n in step.names]
             params = [self.config.effective_params(n) for n in step.names]
             caps_ok = self._caps.apply(self.config, infos, step.allocation, params)
             for i, (info, p) in enumerate(zip(infos, params, strict=True)):
+                watched = p.filter == ADAPTIVE or p.guard == "probe"  # saturated is known
                 self._status[info.ref.name] = DomainStatus(
                     name=info.ref.name,
                     domid=info.ref.domid,
@@ -140,7 +155,9 @@ class ControlLoop:
                     gain=float(step.gain[i]),
                     response_time_s=self._domains.response_time_s(info.ref.name),
                     c=float(step.c[i]),
-                    saturated=bool(step.saturated[i]) if p.filter == ADAPTIVE else None,
+                    saturated=bool(step.saturated[i]) if watched else None,
+                    probing=None if step.probing is None else bool(step.probing[i]),
+                    pinned_ratio=_ratio(step.pinned_ratio, i),
                 )
             stepped = len(step.names)
         self._domains.end_interval()

@@ -60,7 +60,9 @@ class DomainStatus:
     gain: float
     response_time_s: float | None = None  # the fake backend's model only
     c: float | None = None  # of allocation = prediction / c (adaptive: chosen per interval)
-    saturated: bool | None = None  # adaptive only: usage was at the cap in force
+    saturated: bool | None = None  # adaptive or guard on: usage was at the cap in force
+    probing: bool | None = None  # the saturation guard is raising the cap (guard on)
+    pinned_ratio: float | None = None  # guard: learned usage / cap of a pinned interval
 
 
 @dataclass(frozen=True)
@@ -116,7 +118,18 @@ class _SnapshotCollector(Collector):
         sat = GaugeMetricFamily(
             "viresad_domain_saturated",
             "1 when the domain's usage was at its cap in force in the last interval "
-            "(filter adaptive only: its usage is then a lower bound on demand).",
+            "(filter adaptive, or the saturation guard on: its usage is then a lower bound "
+            "on demand).",
+            labels=["domain"],
+        )
+        probing = GaugeMetricFamily(
+            "viresad_domain_guard_probing",
+            "1 while the saturation guard raises the domain's cap to find its demand.",
+            labels=["domain"],
+        )
+        ratio = GaugeMetricFamily(
+            "viresad_domain_pinned_ratio",
+            "Saturation guard: usage / cap the domain reads when pinned at its cap (learned).",
             labels=["domain"],
         )
         rt = GaugeMetricFamily(
@@ -136,8 +149,12 @@ class _SnapshotCollector(Collector):
                 c.add_metric([d.name], d.c)
             if d.saturated is not None:
                 sat.add_metric([d.name], 1.0 if d.saturated else 0.0)
+            if d.probing is not None:
+                probing.add_metric([d.name], 1.0 if d.probing else 0.0)
+            if d.pinned_ratio is not None:
+                ratio.add_metric([d.name], d.pinned_ratio)
         yield from fams.values()
-        yield from (f for f in (c, sat) if f.samples)
+        yield from (f for f in (c, sat, probing, ratio) if f.samples)
         if rt.samples:
             yield rt
         yield GaugeMetricFamily(

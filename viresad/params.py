@@ -156,6 +156,34 @@ class FilterParams:
         "W(k) from the last `window` usage differences, or fixed: W = w0 at every interval",
         choices=PROCESS_NOISE,
     )
+    # --- the saturation guard (filters/guard.py), every filter ---
+    guard: str = setting(
+        "probe",
+        "probe: raise the cap of a domain pinned at it until usage stops following; off: the "
+        "paper's filters exactly",
+        choices=("probe", "off"),
+    )
+    guard_min_ratio: float = setting(
+        0.65,
+        "guard: usage >= this share of the cap (flat samples) may be pinned, until r is learned",
+        **_SHARE,
+    )
+    guard_margin: float = setting(
+        0.05,
+        "guard: once r is learned, usage >= (r - margin) x cap (flat samples) is pinned",
+        minimum=0.0,
+        maximum=0.5,
+        max_open=True,
+    )
+    guard_flat: float = setting(
+        0.05,
+        "guard: a pinned interval's 1-s samples have a std-dev <= this share of the cap",
+        minimum=0.0,
+        maximum=1.0,
+    )
+    guard_growth: float = setting(
+        1.5, "guard: a probe's next cap >= growth x the cap in force", minimum=1.05, maximum=10.0
+    )
 
     @property
     def predicting(self) -> str:

@@ -53,7 +53,8 @@ def test_robust_noise_variance_sees_noise_not_a_step():
 def test_saturated_domain_is_not_believed_and_grows_fast():
     """At the cap, the paper's filters take usage = demand; adaptive takes it as a bound."""
     results = {}
-    for name, params in (("kalman", FilterParams(filter="kalman")), ("adaptive", ADAPTIVE)):
+    paper = FilterParams(filter="kalman", guard="off")  # the paper's filter as specified
+    for name, params in (("kalman", paper), ("adaptive", ADAPTIVE)):
         bank, slot = one(params)
         for _ in range(10):
             bank.step(slot, np.array([60.0]), np.array([np.nan]))
@@ -121,11 +122,12 @@ def test_caps_fall_by_at_most_max_drop_per_interval():
 
 
 def test_paper_filters_are_unchanged_by_the_adaptive_inputs():
-    """cap and throttled are adaptive's inputs only: kalman gives the same either way."""
+    """cap and throttled are adaptive's (and the guard's) inputs only: kalman with guard off
+    gives the same either way."""
     rng = np.random.default_rng(4)
     ys = rng.uniform(0, 100, size=40)
-    a, sa = one(FilterParams(filter="kalman"))
-    b, sb = one(FilterParams(filter="kalman"))
+    a, sa = one(FilterParams(filter="kalman", guard="off"))
+    b, sb = one(FilterParams(filter="kalman", guard="off"))
     for y in ys:
         ra = a.step(sa, np.array([y]))
         rb = b.step(sb, np.array([y]), np.array([20.0]), np.array([0.9]))
@@ -152,12 +154,12 @@ class CensoringBackend(ScriptedBackend):
         return replace(super().poll(), throttling=tuple((r, counters) for r in self.demand))
 
 
-def intervals_to_cover(filter_name: str) -> tuple[int, list]:
+def intervals_to_cover(filter_name: str, guard: str = "off") -> tuple[int, list]:
     clock = ManualClock()
     backend = CensoringBackend(clock)
     ref = backend.add("web", 3, 30.0)
     backend.demand[ref] = 30.0
-    config = Config(controller=FilterParams(filter=filter_name))
+    config = Config(controller=FilterParams(filter=filter_name, guard=guard))
     loop = ControlLoop(config, backend, clock, Metrics(process=False))
     loop.start()
     interval(loop, clock, 30)
@@ -171,7 +173,7 @@ def intervals_to_cover(filter_name: str) -> tuple[int, list]:
 
 
 def test_closed_loop_a_censored_step_is_caught_faster():
-    n_kalman, _ = intervals_to_cover("kalman")
+    n_kalman, _ = intervals_to_cover("kalman")  # the paper's kalman: guard off
     n_adaptive, snaps = intervals_to_cover("adaptive")
     assert n_adaptive < n_kalman
     assert snaps[0].saturated is True  # the loop passed the cap in force and the throttling

@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+from support.guard_off import guard_off
 from support.scripted import ScriptedBackend, interval
 
 from viresad.backends.base import DomainInfo, DomainRef, Frame, Poll, Throttling
@@ -122,7 +123,7 @@ def test_plausible_samples_within_the_tolerance_are_kept(usage, vcpus):
 def _loop(usage_web: float):
     clock = ManualClock()
     be = ScriptedBackend(clock)
-    loop = ControlLoop(Config(), be, clock, Metrics(process=False))
+    loop = ControlLoop(guard_off(Config()), be, clock, Metrics(process=False))
     web = be.add("web", 3, 40.0)
     db = be.add("db", 4, 20.0, cap=50)
     loop.start()

@@ -4,6 +4,7 @@ import math
 import threading
 
 import pytest
+from support.guard_off import guard_off
 from support.scripted import ScriptedBackend, interval
 
 from viresad.backends.base import BackendError
@@ -16,7 +17,7 @@ from viresad.metrics import Metrics
 def make(config: Config | None = None):
     clock = ManualClock()
     backend = ScriptedBackend(clock)
-    cfg = config or Config()
+    cfg = guard_off(config or Config())  # the paper's arithmetic on flat scripted usage
     loop = ControlLoop(cfg, backend, clock, Metrics(process=False))
     return loop, backend, clock
 
@@ -68,7 +69,7 @@ def test_reload_out_of_dry_run_writes_the_caps_it_had_only_computed():
     loop.start()
     assert interval(loop, clock, 4).domains[0].cap_pct == 50
     assert be.calls == []
-    loop.apply_config(build({"controller": {"filter": "last"}}, "t"))
+    loop.apply_config(guard_off(build({"controller": {"filter": "last"}}, "t")))
     interval(loop, clock, 2)  # filters restart at a_max, then usage / c = 50 again
     assert be.caps[web] == 50
     assert ("set", web, 50) in be.calls

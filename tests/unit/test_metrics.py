@@ -22,7 +22,9 @@ def render() -> str:
             7,
             35.0,
             (
-                DomainStatus("db", 4, "mcckf", 20.0, 21.5, 27, 0.8, None),
+                DomainStatus(
+                    "db", 4, "mcckf", 20.0, 21.5, 27, 0.8, None, probing=True, pinned_ratio=0.85
+                ),
                 DomainStatus("web", 3, "hinf", 40.0, 41.0, 51, 1.25, 0.25, c=0.8),
                 DomainStatus("api", 5, "adaptive", 30.0, 30.5, 40, 0.4, c=0.875, saturated=True),
             ),

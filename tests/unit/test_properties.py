@@ -33,6 +33,7 @@ def params(draw, filters=FILTERS):
         x0=draw(st.none() | st.floats(min_value=0.0, max_value=a_max)),
         clamp_state=draw(st.booleans()),
         floor_at_usage=draw(st.booleans()),
+        guard="off",  # reference.py is Algorithm 1 (and adaptive); the guard: test_guard.py
     )
     if p.filter == "adaptive":
         c_min = draw(st.floats(min_value=0.05, max_value=1.0))

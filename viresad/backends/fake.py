@@ -38,7 +38,8 @@ domain's demand therefore depends only on the seed, its name and its config: add
 domain does not change another's, a reboot keeps the workload, and `true_demand_pct` can
 look at any window (past or future) without disturbing the simulation.
 
-Caps and backlog. The effective limit is the cap, or 100 * vcpus when uncapped (a cap
+Caps and backlog. The effective limit is the cap x `pinned_ratio` (1.0 unless set: a real
+host's pinned guest may read 0.7-0.9 of its cap), or 100 * vcpus when uncapped (a cap
 written in the middle of a period counts for the rest of that period, time-weighted).
 served = min(demand + backlog, limit); the unserved part is carried as backlog and served
 later, when the limit allows. The backlog is bounded at `BACKLOG_BOUND_S` = 60 s worth of
@@ -248,6 +249,15 @@ class FakeDomainConfig:
         minimum=0,
         min_open=True,
         maximum=3600,
+        restart=True,
+    )
+    # A real host's pinned guest reads below its cap (Xen under load: 0.7-0.9 of it).
+    pinned_ratio: float = setting(
+        1.0,
+        "A capped domain at its limit serves, and reads, this share of its cap.",
+        minimum=0,
+        min_open=True,
+        maximum=1.0,
         restart=True,
     )
 
@@ -822,7 +832,7 @@ class FakeBackend:
         self._advance()
         now = float(self.clock.now())
         old = int(self._cap[i])
-        old_limit = float(old if old > 0 else 100 * int(self._vcpus[i]))
+        old_limit = float(old * self._pinned[i] if old > 0 else 100 * int(self._vcpus[i]))
         self._cap[i] = cap
         if self._started:
             start = self.simulated_until_s
@@ -837,6 +847,10 @@ class FakeBackend:
 
     def _limits(self) -> np.ndarray:
         return np.where(self._cap > 0, self._cap, 100 * self._vcpus).astype(float)
+
+    def _served_limits(self) -> np.ndarray:
+        """What a domain at its limit is served: pinned_ratio x its cap (uncapped: all)."""
+        return np.where(self._cap > 0, self._cap * self._pinned, 100 * self._vcpus).astype(float)
 
     def _table_for(
         self, specs: Sequence[FakeDomainConfig], cache: dict[int, tuple[int, np.ndarray]]
@@ -893,6 +907,7 @@ class FakeBackend:
         for key in [k for k in self._noise_cache if k not in live]:
             del self._noise_cache[key]
         self._bound = self._table.mean_pct * (BACKLOG_BOUND_S / self.sample_period_s)
+        self._pinned = np.array([s.pinned_ratio for s in self._specs], dtype=float)
         self._infos = (
             DomainInfo(DOM0_REF, DOM0_VCPUS),
             *(DomainInfo(r, int(v)) for r, v in zip(self._refs, self._vcpus, strict=True)),
@@ -924,7 +939,7 @@ class FakeBackend:
         sp = self.sample_period_s
         m = k1 - k0
         demand = self._table.demand(k0, k1)
-        limit = self._limits()
+        limit = self._served_limits()
         first_limit = limit
         if self._lim_dirty.any():
             end = self._t0 + (k0 + 1) * sp

@@ -30,6 +30,8 @@ import numpy as np
 from viresad import filters
 from viresad.allocation import allocate
 from viresad.filters import adaptive as ad
+from viresad.filters import guard as gd
+from viresad.filters.guard import Guard, GuardStep
 from viresad.filters.noise import mimo_process_noise, siso_w
 from viresad.params import ADAPTIVE, EQUATIONS, FilterParams, GroupSpec
 
@@ -66,6 +68,9 @@ class StepResult:
     gain: np.ndarray  # K(k) (the diagonal of K for MIMO groups)
     c: np.ndarray  # the c of a(k+1) = x(k+1|k) / c: the configured one, or adaptive's
     saturated: np.ndarray  # adaptive: usage was at the cap in force (censored); else False
+    # the saturation guard (guard.py): a probe in flight; the learned pinned reading r
+    probing: np.ndarray | None = None
+    pinned_ratio: np.ndarray | None = None
 
 
 def siso_update(
@@ -129,6 +134,10 @@ class SisoBank:
         "throttle_threshold",
         "saturation_growth",
         "max_drop",
+        "guard_margin",
+        "guard_min_ratio",
+        "guard_growth",
+        "guard_flat",
     )
 
     def __init__(self, capacity: int = 16) -> None:
@@ -137,6 +146,7 @@ class SisoBank:
         self._tmax = 2  # columns of z_hist: the longest window or v_window in use
         self._emax = 1  # columns of r_hist: the longest error_window in use
         self._alloc_arrays(max(capacity, 1))
+        self.guard = Guard(self.capacity)
 
     def _alloc_arrays(self, cap: int) -> None:
         f = lambda: np.zeros(cap)  # noqa: E731
@@ -160,6 +170,7 @@ class SisoBank:
         self.z_count = np.zeros(cap, dtype=np.int64)
         self.z_hist = np.zeros((cap, self._tmax))  # newest first
         self.in_use = np.zeros(cap, dtype=bool)
+        self.guard_on = np.zeros(cap, dtype=bool)
 
     def _grow(self, cap: int, tmax: int, emax: int) -> None:
         old = {k: v for k, v in vars(self).items() if isinstance(v, np.ndarray)}
@@ -175,6 +186,7 @@ class SisoBank:
                 new[:n_old] = arr
         for name, arr in old_par.items():
             self.par[name][:n_old] = arr
+        self.guard.grow(cap)
 
     @property
     def capacity(self) -> int:
@@ -206,6 +218,7 @@ class SisoBank:
         self.v_window[slot] = params.v_window
         self.v_max[slot] = ad.v_ceiling(params)
         self.error_window[slot] = params.error_window
+        self.guard_on[slot] = params.guard == "probe"
         for name in self._PARAM_FIELDS:
             self.par[name][slot] = (
                 params.initial_estimate if name == "x0" else getattr(params, name)
@@ -218,6 +231,7 @@ class SisoBank:
         if not self.in_use[slot]:
             raise KeyError(f"slot {slot} is not in use")
         self.in_use[slot] = False
+        self.guard.forget(slot)
         self._free.append(slot)
 
     def reset(self, slot: int) -> None:
@@ -231,6 +245,7 @@ class SisoBank:
         self.z_hist[slot] = 0.0
         self.y_prev[slot] = 0.0
         self.r_hist[slot] = np.nan
+        self.guard.reset(slot)
         self.alloc[slot] = allocate(
             p["x0"][slot], 0.0, p["c"][slot], p["a_min"][slot], p["a_max"][slot], False
         )
@@ -260,6 +275,8 @@ class SisoBank:
         window = self.window[s]
         # adaptive.py steps 1-2: a saturated domain's usage is only a bound on its demand
         adapt = self._adaptive_steps(s, p, y, x_prior, cap, throttled, in_force)
+        # guard.py steps 1 and 3 (None: off, or no cap known, as in replay)
+        guard = self.guard.start(s, self.guard_on[s], p, y, cap, usage_std, throttled)
         y_seen = adapt.y_seen  # what the filters are given
 
         # 1. noise: z(k) joins the history; W(k) by eq. (variance), W0 until T z's exist
@@ -280,6 +297,8 @@ class SisoBank:
             self.equations_index[s],
         )
         x, p_post, gain = adapt.censored(x, p_post, gain, p_prior)
+        if guard is not None:  # guard.py step 4: a pinned domain's demand >= its usage
+            x = guard.bound(x, y)
         x = np.where(self.clamp[s], np.clip(x, 0.0, p["a_max"]), x)
 
         # 3. predict (A = I): x(k+1|k) = x(k|k), P(k+1|k) = P(k|k) + W(k)
@@ -288,6 +307,8 @@ class SisoBank:
         # 4. allocate a(k+1), eq. (stoch4), with adaptive's headroom c and move limits
         c = adapt.headroom(p["c"], x_prior, y)
         alloc = adapt.shape(allocate(prediction, y, c, p["a_min"], p["a_max"], self.floor[s]))
+        if guard is not None:  # guard.py steps 5 and 2: scale by 1/r, probe
+            alloc = guard.allocate(alloc, prediction / c, p)
 
         self.x_prior[s], self.p_prior[s], self.p_post[s] = prediction, p_next, p_post
         self.alloc[s] = alloc
@@ -298,7 +319,9 @@ class SisoBank:
                 self.reset(int(slot))
             alloc = alloc.copy()
             alloc[broken] = np.nan
-        return StepResult(in_force, prediction, alloc, gain, c.copy(), adapt.saturated)
+        return _with_guard(
+            StepResult(in_force, prediction, alloc, gain, c.copy(), adapt.saturated), guard
+        )
 
     def _adaptive_steps(
         self,
@@ -354,6 +377,22 @@ class SisoBank:
         return z_hist, count
 
 
+def _with_guard(result: StepResult, guard: GuardStep | None) -> StepResult:
+    """The guard's state joins the step's result (saturated: adaptive's or the guard's)."""
+    if guard is None:
+        return result
+    return StepResult(
+        result.allocation_in_force,
+        result.prediction,
+        result.allocation,
+        result.gain,
+        result.c,
+        result.saturated | guard.sure,
+        guard.probing,
+        guard.guard.ratio[guard.rows].copy(),
+    )
+
+
 def _rows(slots: np.ndarray) -> slice | np.ndarray:
     """The usual case, every domain in slot order, as a slice: the step works on views."""
     m = len(slots)
@@ -374,6 +413,10 @@ class MimoGroup:
             raise ValueError("a MIMO group needs at least one domain")
         self.params = params
         self.n = n
+        # the saturation guard per member (guard.py), with the group's parameters
+        self.guard = Guard(n)
+        self._guard_on = np.full(n, params.guard == "probe")
+        self._guard_par = {f: np.full(n, float(getattr(params, f))) for f in gd.PARAM_FIELDS}
         self.mimo_gain = gain_function(params.filter, params.equations, "mimo")
         self.reset()
 
@@ -386,6 +429,8 @@ class MimoGroup:
         self.y_prev: np.ndarray | None = None
         self.z_hist: list[np.ndarray] = []
         self.alloc = np.full(n, allocate(x0, 0.0, p.c, p.a_min, p.a_max, False))
+        if hasattr(self, "guard"):
+            self.guard.reset(slice(0, n))
 
     def process_noise(self) -> np.ndarray:
         """W(k) by eq. (covariance) over the last T difference vectors, W0 until T exist
@@ -394,10 +439,21 @@ class MimoGroup:
             return mimo_process_noise(np.asarray(self.z_hist))
         return self.params.w0 * np.eye(self.n)
 
-    def step(self, y: np.ndarray) -> StepResult:
+    def step(
+        self,
+        y: np.ndarray,
+        cap: np.ndarray | None = None,
+        usage_std: np.ndarray | None = None,
+        throttled: np.ndarray | None = None,
+    ) -> StepResult:
+        """One interval; `cap`, `usage_std` and `throttled` per member, for the guard."""
         p = self.params
         y = np.asarray(y, dtype=float)
         in_force = self.alloc.copy()
+        rows = slice(0, self.n)
+        guard = self.guard.start(
+            rows, self._guard_on, self._guard_par, y, cap, usage_std, throttled
+        )
 
         # 1. noise
         if self.y_prev is not None:
@@ -411,6 +467,8 @@ class MimoGroup:
         k, p_post = self.mimo_gain(self.p_prior, self.p_post, e, p.v, p.theta, p.sigma)
         p_post = 0.5 * (p_post + p_post.T)
         x = self.x_prior + k @ e
+        if guard is not None:  # guard.py step 4, per member
+            x = guard.bound(x, y)
         if p.clamp_state:
             x = np.clip(x, 0.0, p.a_max)
 
@@ -419,7 +477,9 @@ class MimoGroup:
 
         # 4. allocate a(k+1), eq. (stoch4)
         self.alloc = allocate(x, y, p.c, p.a_min, p.a_max, p.floor_at_usage)
-        return StepResult(
+        if guard is not None:  # guard.py steps 5 and 2, per member
+            self.alloc = guard.allocate(self.alloc, x / p.c, self._guard_par)
+        result = StepResult(
             in_force,
             x.copy(),
             self.alloc.copy(),
@@ -427,6 +487,7 @@ class MimoGroup:
             np.full(self.n, p.c),
             np.zeros(self.n, dtype=bool),
         )
+        return _with_guard(result, guard)
 
 
 @dataclass(frozen=True)
@@ -441,6 +502,9 @@ class BankStep:
     gain: np.ndarray
     c: np.ndarray
     saturated: np.ndarray
+    # the saturation guard: a probe in flight, the learned pinned ratio r (NaN: not learned)
+    probing: np.ndarray | None = None
+    pinned_ratio: np.ndarray | None = None
 
     @classmethod
     def empty(cls) -> BankStep:
@@ -551,7 +615,9 @@ class DomainBank:
             if len(positions) < group.n:
                 continue
             idx = np.asarray([positions[j] for j in range(group.n)], dtype=np.int64)
-            result = group.step(usage[idx])
+            result = group.step(
+                usage[idx], _pick(cap, idx), _pick(usage_std, idx), _pick(throttled, idx)
+            )
             if not (np.isfinite(result.allocation).all() and np.isfinite(group.p_prior).all()):
                 group.reset()  # an overflow: the group starts over, its allocations unusable
                 result.allocation[:] = np.nan
@@ -569,4 +635,24 @@ class DomainBank:
             cat("gain"),
             cat("c"),
             cat("saturated"),
+            _cat_optional([r.probing for _, r in parts], [len(i) for i, _ in parts], False),
+            _cat_optional([r.pinned_ratio for _, r in parts], [len(i) for i, _ in parts], np.nan),
         )
+
+
+def _pick(values: np.ndarray | None, idx: np.ndarray) -> np.ndarray | None:
+    return None if values is None else np.asarray(values, dtype=float)[idx]
+
+
+def _cat_optional(
+    arrays: Sequence[np.ndarray | None], sizes: Sequence[int], fill: float
+) -> np.ndarray | None:
+    """The parts' optional arrays end to end (a part without one: `fill`); None if none has."""
+    if all(a is None for a in arrays):
+        return None
+    return np.concatenate(
+        [
+            np.full(n, fill) if a is None else np.asarray(a, dtype=float)
+            for a, n in zip(arrays, sizes, strict=True)
+        ]
+    )

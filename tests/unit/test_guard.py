@@ -1,0 +1,248 @@
+"""The saturation guard (filters/guard.py): no domain stays trapped below its demand.
+
+Closed loop on the real ControlLoop with the fake backend, whose `pinned_ratio` makes a
+domain at its cap read (and serve) that share of it, as a busy real Xen host does.
+"""
+
+import numpy as np
+import pytest
+from support.scripted import interval
+
+from viresad.backends.fake import DemandConfig, FakeBackend, FakeConfig, FakeDomainConfig
+from viresad.clock import ManualClock
+from viresad.config import Config
+from viresad.filters import guard as gd
+from viresad.filters.bank import DomainBank, SisoBank
+from viresad.loop import ControlLoop
+from viresad.metrics import Metrics
+from viresad.params import FILTERS, FilterParams, GroupSpec
+
+STEP_AT = 30  # intervals of 5 s before the demand step
+
+
+def closed_loop(
+    filter_name: str,
+    ratio: float,
+    *,
+    guard: str = "probe",
+    pct: float = 20.0,
+    step_pct: float = 80.0,
+    intervals: int = 50,
+    noise_pct: float = 2.0,
+) -> list[int]:
+    """The cap in force after each interval, one 1-vCPU domain stepping pct -> step_pct."""
+    clock = ManualClock()
+    demand = DemandConfig(model="step", pct=pct, step_pct=step_pct, at_s=STEP_AT * 5.0)
+    spec = FakeDomainConfig("g", vcpus=1, demand=demand, noise_pct=noise_pct, pinned_ratio=ratio)
+    backend = FakeBackend(FakeConfig(domains=(spec,)), clock)
+    config = Config(controller=FilterParams(filter=filter_name, guard=guard))
+    loop = ControlLoop(config, backend, clock, Metrics(process=False))
+    loop.start()
+    caps = []
+    for _ in range(intervals):
+        snap = interval(loop, clock)
+        caps.append(snap.domains[0].cap_pct if snap.domains else 0)
+    return caps
+
+
+# The printed H-infinity filter at a_max with demand 80 +- 2 has gains > 1: its cap dips to
+# 41-89 now and then with the guard off too (measured: closed_loop("hinf", 1.0, guard="off")),
+# a property of the filter, not a trap; the guard reaches the demand within 2 intervals.
+HINF_DIPS = pytest.mark.xfail(strict=True, reason="hinf's own overshoot at a_max, guard or not")
+
+
+@pytest.mark.parametrize("filter_name", FILTERS)
+@pytest.mark.parametrize("ratio", [0.7, 0.8, 0.9, 1.0], ids=["r0.7", "r0.8", "r0.9", "r1.0"])
+def test_a_step_is_served_within_8_intervals_at_any_pinned_ratio(filter_name, ratio, request):
+    if filter_name == "hinf" and ratio == 1.0:
+        request.applymarker(HINF_DIPS)
+    caps = closed_loop(filter_name, ratio)
+    assert max(caps[STEP_AT : STEP_AT + 8]) >= 0.9 * 80, caps[STEP_AT:]  # reached in 8
+    after = caps[STEP_AT + 7 :]  # from the 8th interval after the step on
+    assert min(after) >= 0.9 * 80, caps[STEP_AT:]  # and stays there
+
+
+def test_hinf_reaches_the_step_within_8_intervals_at_ratio_1():
+    caps = closed_loop("hinf", 1.0)
+    assert max(caps[STEP_AT : STEP_AT + 8]) >= 0.9 * 80, caps[STEP_AT:]
+
+
+@pytest.mark.parametrize("filter_name", FILTERS)
+@pytest.mark.parametrize("ratio", [0.7, 0.8, 0.9, 1.0])
+def test_a_steady_demand_does_not_drift_up(filter_name, ratio):
+    """Probes are single intervals; the cap held stays low and has no upward trend."""
+    caps = np.array(closed_loop(filter_name, ratio, step_pct=20.0, intervals=120))
+    steady = caps[20:]
+    assert np.median(steady) <= 45, steady
+    assert steady[-30:].mean() <= steady[:30].mean() + 5, steady
+    assert np.mean(steady > 45) <= 0.05, steady  # an occasional one-interval probe only
+
+
+def test_guard_off_reproduces_the_trap():
+    caps = closed_loop("mcckf", 0.8, guard="off")
+    assert max(caps[STEP_AT + 5 :]) < 0.5 * 80  # stays far below the demand, for good
+    assert closed_loop("mcckf", 0.8)[-1] >= 0.9 * 80
+
+
+def test_perfectly_flat_usage_is_probed_once_then_held_out_of_the_ambiguous_zone():
+    """Flat usage at c x cap reads like a pin at ratio c: one probe, then a cap at which a
+    pinned domain would read more than it does."""
+    caps = closed_loop("last", 1.0, step_pct=20.0, intervals=40, noise_pct=0.0)
+    assert max(caps) <= 45
+    assert caps[-1] == caps[-10]  # settled: no more probes
+    assert 20.0 / caps[-1] < FilterParams().guard_min_ratio
+
+
+# --- the bank, one interval at a time ------------------------------------------------------
+
+
+def bank_of(params: FilterParams) -> tuple[SisoBank, np.ndarray]:
+    bank = SisoBank()
+    return bank, np.array([bank.add(params)])
+
+
+def step(bank, slots, y, cap, std=0.0):
+    n = len(slots)
+    return bank.step(
+        slots,
+        np.full(n, float(y)),
+        np.full(n, float(cap)),
+        usage_std=np.full(n, float(std)),
+    )
+
+
+def test_probe_raises_the_cap_geometrically_and_learns_the_ratio():
+    bank, s = bank_of(FilterParams(filter="kalman"))
+    for _ in range(10):
+        step(bank, s, 40.0, 50.0, std=3.0)  # noisy: not pinned
+    r = step(bank, s, 35.0, 50.0)  # flat at 0.7 x cap: may be pinned
+    assert r.saturated[0] == np.False_  # suspected, not sure: r unknown, below the cap
+    assert r.probing[0]
+    assert r.allocation[0] >= 1.5 * 50.0
+    r = step(bank, s, 52.5, 75.0)  # usage followed the cap up: it was pinned at 0.7
+    assert r.saturated[0]
+    assert r.pinned_ratio[0] == pytest.approx(0.7)
+    assert r.probing[0] and r.allocation[0] == 100.0  # still pinned: on, up to a_max
+    r = step(bank, s, 60.0, 100.0, std=3.0)  # not pinned any more: handed back
+    assert not r.probing[0]
+    assert r.prediction[0] >= 60.0  # the censored update: demand >= what was seen
+    assert r.allocation[0] == pytest.approx(100.0)  # 60 / 0.8 / 0.7 > a_max
+
+
+def test_a_failed_probe_backs_off_and_holds_the_cap_out_of_the_zone():
+    bank, s = bank_of(FilterParams(filter="last"))
+    r = step(bank, s, 40.0, 50.0)
+    assert r.probing[0] and r.allocation[0] == pytest.approx(75.0)
+    r = step(bank, s, 40.0, 75.0)  # usage did not follow: it was not pinned
+    assert not r.probing[0]
+    assert np.isnan(r.pinned_ratio[0])
+    held = r.allocation[0]
+    assert held == pytest.approx(40.0 / (0.65 - 0.05))  # held below the zone's threshold
+    r = step(bank, s, 40.0, round(held))
+    assert not r.probing[0] and r.allocation[0] == pytest.approx(held)
+
+
+def test_throttling_is_saturation_below_the_ratio():
+    bank, s = bank_of(FilterParams(filter="mcckf"))
+    r = bank.step(s, np.array([20.0]), np.array([50.0]), np.array([0.8]))
+    assert r.saturated[0] and r.probing[0]
+    assert r.allocation[0] >= 75.0
+
+
+def test_the_host_prior_serves_domains_that_never_probed():
+    bank = SisoBank()
+    slots = np.array([bank.add(FilterParams(filter="last")) for _ in range(3)])
+    y = np.array([35.0, 35.0, 10.0])
+    caps = np.array([50.0, 50.0, 40.0])
+    std = np.array([0.0, 0.0, 3.0])
+    bank.step(slots, y, caps, usage_std=std)
+    r = bank.step(slots, np.array([52.0, 52.0, 10.0]), np.array([75.0, 75.0, 40.0]), usage_std=std)
+    assert r.pinned_ratio[:2] == pytest.approx([0.7, 0.7])
+    assert bank.guard.host_ratio() == pytest.approx(0.7)
+    # the third domain learnt nothing itself, yet its allocation is scaled by the host's r
+    assert r.allocation[2] == pytest.approx(max(10.0 / 0.8 / 0.7, 20.0))
+
+
+def test_no_cap_known_is_the_paper_exactly():
+    """Replay passes no cap: the guard does nothing, bit for bit."""
+    rng = np.random.default_rng(7)
+    ys = rng.uniform(0, 100, size=60)
+    on, s_on = bank_of(FilterParams(filter="mcckf"))
+    off, s_off = bank_of(FilterParams(filter="mcckf", guard="off"))
+    for y in ys:
+        a = on.step(s_on, np.array([y]), usage_max=np.array([y]), usage_std=np.array([0.0]))
+        b = off.step(s_off, np.array([y]))
+        assert a.allocation[0] == b.allocation[0]
+        assert a.prediction[0] == b.prediction[0]
+
+
+def test_guard_off_ignores_caps_and_samples():
+    rng = np.random.default_rng(8)
+    ys = rng.uniform(0, 100, size=60)
+    a, sa = bank_of(FilterParams(filter="hinf", guard="off"))
+    b, sb = bank_of(FilterParams(filter="hinf", guard="off"))
+    for y in ys:
+        ra = a.step(sa, np.array([y]))
+        rb = step(b, sb, y, 0.8 * y + 1, std=0.0)
+        assert ra.allocation[0] == rb.allocation[0]
+        assert not rb.saturated[0]
+
+
+def test_rows_are_independent_and_a_removed_slot_starts_clean():
+    bank = SisoBank()
+    a, b = bank.add(FilterParams()), bank.add(FilterParams())
+    slots = np.array([a, b])
+    bank.step(slots, np.array([35.0, 10.0]), np.array([50.0, 40.0]), usage_std=np.array([0, 3.0]))
+    r = bank.step(slots, np.array([52.0, 10.0]), np.array([75.0, 40.0]))
+    assert r.pinned_ratio[0] == pytest.approx(0.7) and np.isnan(r.pinned_ratio[1])
+    bank.remove(a)
+    c = bank.add(FilterParams())
+    assert c == a
+    assert np.isnan(bank.guard.ratio[c]) and np.isnan(bank.guard.probe_cap[c])
+
+
+def test_mimo_group_members_are_guarded_each():
+    group = GroupSpec("app", ("web", "db"), FilterParams(filter="kalman", theta=0.1))
+    bank = DomainBank(lambda name: FilterParams(), [group])
+    names = ["web", "db"]
+    usage = np.array([35.0, 10.0])
+    r = bank.step(names, usage, np.array([50.0, 40.0]), usage_std=np.array([0.0, 3.0]))
+    assert list(r.probing) == [True, False]
+    assert r.allocation[0] >= 75.0
+    r = bank.step(names, np.array([52.0, 10.0]), np.array([75.0, 40.0]))
+    assert r.pinned_ratio[0] == pytest.approx(0.7)
+
+
+def test_guard_costs_little_at_10000_domains_shape():
+    """Vectorised: one step over 10,000 domains with every one probing gives one row each."""
+    bank = SisoBank()
+    n = 10_000
+    slots = np.array([bank.add(FilterParams()) for _ in range(n)])
+    y = np.full(n, 35.0)
+    r = bank.step(slots, y, np.full(n, 50.0), usage_std=np.zeros(n))
+    assert r.probing.shape == (n,) and r.probing.all()
+    assert gd.BACKOFF_MIN < gd.BACKOFF_MAX
+
+
+def test_fake_pinned_ratio_serves_and_reads_that_share_of_the_cap():
+    clock = ManualClock()
+    demand = DemandConfig(model="constant", pct=80.0)
+    spec = FakeDomainConfig("g", demand=demand, noise_pct=0.0, cap_pct=50, pinned_ratio=0.8)
+    backend = FakeBackend(FakeConfig(domains=(spec,)), clock)
+    backend.start()
+    clock.advance(10.0)
+    frames = backend.poll().frames
+    usage = [u for f in frames for ref, u in f.usage_pct if ref.name == "g"]
+    assert usage and all(u == pytest.approx(40.0) for u in usage)  # 0.8 x the cap of 50
+    stats = backend.domain_stats("g")
+    assert stats.limit_pct == 50.0  # the cap itself is what was written
+    assert stats.backlog_pct_s == pytest.approx(40.0 * 10)  # the rest joined the backlog
+    ref = backend.domain_ref("g")
+    backend.remove_cap(ref)
+    clock.advance(1.0)
+    assert backend.poll().frames[-1].usage_pct[-1][1] == pytest.approx(100.0)  # uncapped: all
+
+
+def test_fake_pinned_ratio_is_declared_and_checked():
+    with pytest.raises(ValueError, match="pinned_ratio"):
+        FakeBackend(FakeConfig(domains=(FakeDomainConfig("g", pinned_ratio=0.0),)), ManualClock())
