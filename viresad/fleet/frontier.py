@@ -266,6 +266,5 @@ def plot(path: Path, trace: str, pts: Sequence[Point]) -> None:
     ax.set_title(f"{_stem(trace)}: {n} intervals", fontsize=10)
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=110, bbox_inches="tight")
     plt.close(fig)
