@@ -116,7 +116,7 @@ def iter_batches(
     where = str(part or path)
     if batch_domains is None:
         try:
-            small = input_bytes(path) <= WHOLE_BYTES
+            small = input_bytes(part or path) <= WHOLE_BYTES  # a part: its own size
         except OSError as exc:
             raise TraceError(f"{path}: cannot open: {exc.strerror or exc}") from exc
         batch_domains = 0 if small else BATCH_DOMAINS
