@@ -96,6 +96,18 @@ def _parser() -> argparse.ArgumentParser:
     _add_fleet_flags(fr)
     fr.set_defaults(group=[], compare=None)
 
+    # viresad record (H14): sample like the daemon, write no cap, append a trace
+    rec = sub.add_parser(
+        "record",
+        allow_abbrev=False,
+        help="sample the host like the daemon (no cap written) and append a replay trace",
+    )
+    rec.add_argument(
+        "--config", dest="record_config", metavar="FILE", required=True, help="host config"
+    )
+    rec.add_argument("--out", required=True, metavar="TRACE", help="TRACE.csv or TRACE.csv.gz")
+    rec.add_argument("--intervals", type=int, default=None, help="stop after N intervals")
+
     ex = sub.add_parser(
         "experiment",
         allow_abbrev=False,
@@ -456,6 +468,17 @@ def main(argv: Sequence[str] | None = None) -> int:
             return _run_experiment(args)
         if args.command == "frontier":
             return _run_frontier(args)
+        if args.command == "record":
+            from viresad.record import RecordError, record
+
+            if args.intervals is not None and args.intervals < 1:
+                raise UsageError(f"record: --intervals must be >= 1, got {args.intervals}")
+            try:
+                got = record(load(args.record_config), args.out, max_intervals=args.intervals)
+            except RecordError as exc:
+                raise UsageError(str(exc)) from exc
+            print(f"{args.out}: {got.rows} rows, {got.intervals} intervals", file=sys.stderr)
+            return 0
         if not args.config:
             _parser().error("--config FILE is required to run the daemon (see config/demo.yaml)")
         config = load(args.config)
