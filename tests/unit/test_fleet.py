@@ -208,3 +208,15 @@ def test_generator_is_seeded_and_planetlab_like(tmp_path):
     assert 2 < np.median(usage.mean(axis=1)) < 30  # mostly low, as PlanetLab's VMs
     result = replay_local(tmp_path / "a", ["kalman"], params, batch_domains=5)
     assert result.domains == 30 and result.summaries[0].intervals == 30 * 288
+
+
+def test_names_that_need_quotes_are_written_as_csv_writer_quotes_them(tmp_path):
+    path = tmp_path / "q.csv"
+    path.write_text('time,domain,usage\n5,"a,b",3\n10,"a,b",4.25\n5,"q""x",1e-7\n7, web ,2\n')
+    old, new = tmp_path / "old.csv", tmp_path / "new.csv"
+    _plain(path, ALL, old)
+    replay_local(path, ALL, params, out=new)
+    assert new.read_bytes() == old.read_bytes() and b'"a,b"' in new.read_bytes()
+    gz = tmp_path / "new.csv.gz"
+    replay_local(path, ALL, params, out=gz)
+    assert gzip.decompress(gz.read_bytes()) == old.read_bytes()

@@ -239,3 +239,30 @@ def test_ctrl_c_exits_130_without_a_traceback(monkeypatch, capsys):
     monkeypatch.setattr(cli, "_run_replay", interrupted)
     assert main(["replay", str(TRACE)]) == 130
     assert capsys.readouterr().err == "viresad: interrupted\n"
+
+
+def test_without_pyarrow_replay_reads_csv_with_the_plain_reader(tmp_path, monkeypatch, capsys):
+    """The Debian package has no pyarrow: `viresad replay` on a CSV works the same."""
+    import viresad.fleet.cli as fleet_cli
+
+    monkeypatch.setattr(fleet_cli, "have_arrow", lambda: False)
+    out = tmp_path / "out.csv"
+    assert main(["replay", str(TRACE), "--compare", "kalman,oracle", "--out", str(out)]) == 0
+    assert "kalman" in capsys.readouterr().out
+    trace = read_trace(TRACE)
+    assert len(list(csv.DictReader(out.open()))) == len(trace)
+    assert main(["replay", str(TRACE), "--engine", "dask"]) == 2
+    assert "pip install 'viresad[fleet]'" in capsys.readouterr().err
+    assert main(["replay", str(TRACE), str(TRACE)]) == 2
+    capsys.readouterr()
+
+
+def test_a_process_without_pyarrow_replays_a_csv():
+    code = (
+        "import sys; sys.modules['pyarrow'] = None; sys.modules['dask'] = None\n"
+        "from viresad.cli import main\n"
+        f"sys.exit(main(['replay', {str(TRACE)!r}, '--compare', 'mcckf,oracle']))"
+    )
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    assert "mcckf" in proc.stdout and "oracle" in proc.stdout

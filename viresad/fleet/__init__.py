@@ -7,15 +7,17 @@ plain reader of viresad/trace.py); `require_arrow()` turns a missing extra into 
 
 from __future__ import annotations
 
-import importlib.util
-
 from viresad.trace import TraceError
 
 FLEET_HINT = "install the fleet extra: pip install 'viresad[fleet]'"
 
 
 def have_arrow() -> bool:
-    return importlib.util.find_spec("pyarrow") is not None
+    try:
+        import pyarrow  # noqa: F401
+    except ImportError:
+        return False
+    return True
 
 
 def require_arrow(why: str) -> None:

@@ -11,7 +11,7 @@ import json
 from pathlib import Path
 
 from viresad.config import Config
-from viresad.fleet import have_arrow, require_arrow
+from viresad.fleet import FLEET_HINT, have_arrow, require_arrow
 from viresad.trace import TraceError
 
 
@@ -52,7 +52,10 @@ def wanted(args: argparse.Namespace) -> bool:
     if have_arrow():
         return True
     if _needs_arrow(args) or len(args.trace) > 1:
-        require_arrow("this replay (Parquet, several traces, --engine or --batch-domains)")
+        raise TraceError(
+            f"this replay (Parquet, several traces, --engine or --batch-domains) needs "
+            f"pyarrow: {FLEET_HINT}"
+        )
     return False
 
 

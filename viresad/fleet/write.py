@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
+import pyarrow.csv as pacsv
 import pyarrow.parquet as pq
 
 from viresad.fleet.io import Batch
@@ -96,27 +97,42 @@ def _quoted(names: Sequence[str]) -> list[str]:
     return out
 
 
-def csv_bytes(batch: Batch, runs: Sequence[ReplayRun], with_header: bool) -> bytes:
-    names = pa.array(_quoted(batch.names), pa.string())
+def _text_columns(batch: Batch, runs: Sequence[ReplayRun]) -> tuple[list[pa.Array], bool]:
+    """The CSV fields per column, and whether any needs quotes (a name with , or ")."""
+    quoted = _quoted(batch.names)
+    plain = all(q == n for q, n in zip(quoted, batch.names, strict=True))
+    names = pa.array(quoted, pa.string())
     floats = [batch.usage_pct]
     for r in runs:
         floats += [r.prediction, r.allocation]
     # Arrow's kernels release the GIL: the columns are formatted side by side
     with ThreadPoolExecutor(max_workers=min(4, os.cpu_count() or 1)) as pool:
         texts = list(pool.map(_fixed6, floats))
-    cols = [_general10(batch.time_s), pc.take(names, pa.array(batch.codes)), *texts]
+    return [_general10(batch.time_s), pc.take(names, pa.array(batch.codes)), *texts], plain
+
+
+def write_csv_rows(fh, batch: Batch, runs: Sequence[ReplayRun], with_header: bool) -> None:
+    """Append the batch's rows to `fh` (binary), as csv.writer writes them (\r\n ends)."""
+    if with_header:
+        fh.write((",".join(header([r.filter for r in runs])) + "\r\n").encode())
+    cols, plain = _text_columns(batch, runs)
+    if plain:  # Arrow's CSV writer joins the ready-made fields (no quoting needed)
+        table = pa.table({f"c{i}": c for i, c in enumerate(cols)})
+        options = pacsv.WriteOptions(include_header=False, quoting_style="none", eol="\r\n")
+        sink = pa.PythonFile(fh, mode="w")
+        pacsv.write_csv(table, sink, options)
+        sink.flush()
+        return
     cols[-1] = pc.binary_join_element_wise(cols[-1], "\r\n", "")
     lines = pc.binary_join_element_wise(*cols, ",").cast(pa.large_string())
     if isinstance(lines, pa.ChunkedArray):
         lines = lines.combine_chunks()
+    if not len(lines):
+        return
     offsets = np.frombuffer(lines.buffers()[1], dtype=np.int64)[
         lines.offset : lines.offset + len(lines) + 1
     ]
-    data = lines.buffers()[2]
-    body = data[int(offsets[0]) : int(offsets[-1])].to_pybytes() if len(lines) else b""
-    if not with_header:
-        return body
-    return (",".join(header([r.filter for r in runs])) + "\r\n").encode() + body
+    fh.write(memoryview(lines.buffers()[2])[int(offsets[0]) : int(offsets[-1])])
 
 
 def parquet_table(batch: Batch, runs: Sequence[ReplayRun]) -> pa.Table:
@@ -171,7 +187,7 @@ class RunWriter:
     def write(self, batch: Batch, runs: Sequence[ReplayRun], label: str = "") -> None:
         if self.kind in ("csv", "csv.gz"):
             assert self._fh is not None
-            self._fh.write(csv_bytes(batch, runs, not self._wrote_header))
+            write_csv_rows(self._fh, batch, runs, not self._wrote_header)
             self._wrote_header = True
         elif self.kind == "parquet":
             table = parquet_table(batch, runs)
