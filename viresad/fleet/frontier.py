@@ -256,7 +256,13 @@ def plot(path: Path, trace: str, pts: Sequence[Point]) -> None:
         if f == ORACLE:
             x = min(p.slack for p in mine)
             ax.axvline(x, color="black", linestyle="--", linewidth=1)
-            ax.text(x, floor * 1.3, " oracle: shortfall 0 from here", fontsize=8)
+            ax.text(
+                x,
+                0.02,
+                " oracle: shortfall 0 from here",
+                fontsize=8,
+                transform=ax.get_xaxis_transform(),
+            )
             continue
         xs, ys = _curve(mine)
         ax.plot(xs, np.maximum(ys, floor), marker="o", markersize=3, label=f)
