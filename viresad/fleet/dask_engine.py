@@ -17,7 +17,7 @@ from pathlib import Path
 from viresad.fleet.engine import ParamsFor
 from viresad.fleet.io import iter_batches, parts_of
 from viresad.fleet.run import FleetResult, PartResult, finish, frontier_part, run_part
-from viresad.fleet.write import RunWriter, parquet_table
+from viresad.fleet.write import RunWriter, parquet_table, write_part
 from viresad.trace import TraceError
 
 CONNECT_TIMEOUT_S = 30
@@ -63,13 +63,10 @@ def _replay_task(
     batch_domains: int | None,
     out_dir: str | None,
 ) -> PartResult:
-    import pyarrow.parquet as pq
-
     batches = iter_batches(path, batch_domains, part=Path(part) if part else None)
 
     def emit(batch, runs, j):
-        table = parquet_table(batch, runs)
-        pq.write_table(table, Path(out_dir) / f"part-{label}-{j:05d}.parquet")
+        write_part(parquet_table(batch, runs), Path(out_dir) / f"part-{label}-{j:05d}.parquet")
 
     return run_part(batches, filters, params_for, (), emit if out_dir else None)
 

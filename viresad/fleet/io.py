@@ -263,11 +263,19 @@ class _Pending:
         self.names: list[str] = []
         self.index: dict[str, int] = {}
         self.rows = 0
+        # (dictionary, its codes here, the index they are codes of): a chunk with the same
+        # dictionary as the one before skips the checks of its names
+        self._last_dictionary: tuple[pa.Array, np.ndarray, dict] | None = None
 
     def add(self, where: str, chunk: pa.RecordBatch, first_row: int) -> None:
         dom = chunk.column("domain")
         enc = dom if pa.types.is_dictionary(dom.type) else pc.dictionary_encode(dom)
         idx = enc.indices.to_numpy(zero_copy_only=False)
+        last = self._last_dictionary
+        if last is not None and last[2] is self.index and last[0].equals(enc.dictionary):
+            # a Parquet file's chunks share its dictionary: checked and mapped already
+            self._append(chunk, last[1][idx])
+            return
         values = enc.dictionary.to_pylist()
         # the plain reader's checks of a name, on each distinct value only
         for i, raw in enumerate(values):
@@ -290,7 +298,11 @@ class _Pending:
         )
         if len(self.index) > len(self.names):
             self.names.extend(list(self.index)[len(self.names) :])
-        self.codes.append(mapping[idx])
+        self._last_dictionary = (enc.dictionary, mapping, self.index)
+        self._append(chunk, mapping[idx])
+
+    def _append(self, chunk: pa.RecordBatch, codes: np.ndarray) -> None:
+        self.codes.append(codes)
         for name in chunk.column_names:
             if name != "domain":
                 col = chunk.column(name).to_numpy(zero_copy_only=False)  # null -> NaN

@@ -146,6 +146,16 @@ def parquet_table(batch: Batch, runs: Sequence[ReplayRun]) -> pa.Table:
     return pa.Table.from_arrays(arrays, names=names)
 
 
+# Dictionary pages for the columns that repeat; the floats' dictionaries would be tried and
+# dropped (half the write time of a part, measured)
+PARQUET_OPTIONS = {"use_dictionary": ["time", "domain"], "compression": "snappy"}
+
+
+def write_part(table: pa.Table, path: Path) -> None:
+    """One Parquet part (the local and the Dask engine write the same bytes)."""
+    pq.write_table(table, path, **PARQUET_OPTIONS)
+
+
 class RunWriter:
     """Appends batches to --out; `commit()` renames the complete result into place and
     `abort()` removes what was written."""
@@ -192,12 +202,10 @@ class RunWriter:
         elif self.kind == "parquet":
             table = parquet_table(batch, runs)
             if self._parquet is None:
-                self._parquet = pq.ParquetWriter(str(self.tmp), table.schema)
+                self._parquet = pq.ParquetWriter(str(self.tmp), table.schema, **PARQUET_OPTIONS)
             self._parquet.write_table(table)
         else:
-            pq.write_table(
-                parquet_table(batch, runs), self.part_path(label or f"{self._parts:05d}")
-            )
+            write_part(parquet_table(batch, runs), self.part_path(label or f"{self._parts:05d}"))
             self._parts += 1
 
     def commit(self) -> None:
