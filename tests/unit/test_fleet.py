@@ -220,3 +220,24 @@ def test_names_that_need_quotes_are_written_as_csv_writer_quotes_them(tmp_path):
     gz = tmp_path / "new.csv.gz"
     replay_local(path, ALL, params, out=gz)
     assert gzip.decompress(gz.read_bytes()) == old.read_bytes()
+
+
+def test_groups_replay_the_whole_trace_and_absent_members_are_named(tmp_path, capsys):
+    src = _fleet_like(tmp_path, n_domains=4)
+    args = ["replay", str(src), "--group", "g=vm-0,vm-1", "--format", "json"]
+    assert main([*args, "--batch-domains", "1"]) == 0  # members in one batch regardless
+    assert json.loads(capsys.readouterr().out)["filters"][0]["intervals"] == 160
+    assert main(["replay", str(src), "--group", "g=vm-0,nope"]) == 2
+    assert "group domain(s) nope do not occur" in capsys.readouterr().err
+
+
+def test_progress_bar_only_on_a_terminal(tmp_path, capsys, monkeypatch):
+    pytest.importorskip("tqdm")
+    src = _fleet_like(tmp_path)
+    assert main(["replay", str(src)]) == 0
+    assert capsys.readouterr().err == ""  # not a TTY: no bar
+    import sys
+
+    monkeypatch.setattr(sys.stderr, "isatty", lambda: True, raising=False)
+    assert main(["replay", str(src), "--batch-domains", "2"]) == 0
+    assert "domains" in capsys.readouterr().err

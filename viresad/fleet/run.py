@@ -55,7 +55,11 @@ def run_part(
 ) -> PartResult:
     """The batch function over one part: what a local run and a Dask task both call."""
     result = PartResult({f: [] for f in filters})
+    grouped = {d for g in groups for d in g.domains}
     for j, batch in enumerate(batches):
+        absent = sorted(grouped - set(batch.names))
+        if absent:
+            raise TraceError(f"group domain(s) {', '.join(absent)} do not occur in {batch.path}")
         runs = [replay_batch(batch, f, params_for, groups) for f in filters]
         for f, run in zip(filters, runs, strict=True):
             result.sums[f].append(Sums.of(batch.usage_pct, run))
@@ -98,6 +102,8 @@ def replay_local(
     batch_domains: int | None = None,
 ) -> FleetResult:
     path = Path(path)
+    if groups:  # a group's members must be in one batch: the whole trace at once
+        batch_domains = 0
     writer = RunWriter(out, filters) if out else None
     tick, close = _progress()
     try:
