@@ -404,6 +404,10 @@ class Check:
                 continue
             if kind is None:
                 continue
+            # YAML 1.1 reads an unquoted off/on as a bool: take the word (guard: off)
+            word = {False: "off", True: "on"}.get(value) if isinstance(value, bool) else None
+            if kind == "str" and word in declaration(f)["choices"]:
+                value = word
             checked = self.typed(value, (*path, f.name), kind)
             if checked is not None:
                 out[f.name] = checked

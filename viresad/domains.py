@@ -173,6 +173,7 @@ class DomainTracker:
         usage = np.array([self._sum[n] for n in names]) / np.maximum(count, 1.0)
         mean_sq = np.array([self._sq[n] for n in names]) / np.maximum(count, 1.0)
         std = np.sqrt(np.maximum(mean_sq - usage * usage, 0.0))  # rounding can go below 0
+        std = np.where(count >= 2, std, np.nan)  # one sample has no spread: unknown
         peak = np.array([self._max[n] for n in names], dtype=float)
         return Measured(tuple(self._identity[n] for n in names), usage, peak, std)
 

@@ -16,7 +16,7 @@ fake:
   domains:
     web: {{vcpus: 1, demand: {{model: constant, pct: 40}}, noise_pct: 0}}
     db: {{vcpus: 1, demand: {{model: constant, pct: 20}}, noise_pct: 0}}
-controller: {{filter: {filter}, c: {c}}}
+controller: {{filter: {filter}, c: {c}, guard: "off"}}
 metrics: {{listen: "127.0.0.1:0"}}
 """
 

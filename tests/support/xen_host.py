@@ -59,7 +59,14 @@ def config_text(timeout_s: float = 5.0, **settings: object) -> str:
         },
         "sample_period": 1,
         "interval": 1,
-        "controller": {"filter": "last", "c": 0.8, "a_min": A_MIN, "a_max": A_MAX},
+        # guard off: these tests pin the paper's cap arithmetic on the mock's flat usage
+        "controller": {
+            "filter": "last",
+            "c": 0.8,
+            "a_min": A_MIN,
+            "a_max": A_MAX,
+            "guard": "off",
+        },
         "exclude": [EXCLUDED],
         "min_cap_change": 3,
         "metrics": {"listen": "127.0.0.1:0"},

@@ -246,3 +246,32 @@ def test_fake_pinned_ratio_serves_and_reads_that_share_of_the_cap():
 def test_fake_pinned_ratio_is_declared_and_checked():
     with pytest.raises(ValueError, match="pinned_ratio"):
         FakeBackend(FakeConfig(domains=(FakeDomainConfig("g", pinned_ratio=0.0),)), ManualClock())
+
+
+def test_unquoted_yaml_off_turns_the_guard_off(tmp_path):
+    from viresad.config import load
+
+    path = tmp_path / "host.yaml"
+    path.write_text("backend: fake\ncontroller:\n  guard: off\ndomains:\n  web: {guard: probe}\n")
+    config = load(path)  # YAML 1.1 reads off as false: taken as the word
+    assert config.controller.guard == "off"
+    assert config.params_for("web").guard == "probe"
+
+
+def test_loop_exports_the_guard_state():
+    clock = ManualClock()
+    demand = DemandConfig(model="step", pct=20.0, step_pct=80.0, at_s=50.0)
+    spec = FakeDomainConfig("g", demand=demand, noise_pct=2.0, pinned_ratio=0.8)
+    backend = FakeBackend(FakeConfig(domains=(spec,)), clock)
+    metrics = Metrics(process=False)
+    loop = ControlLoop(Config(), backend, clock, metrics)
+    loop.start()
+    seen = [interval(loop, clock).domains for _ in range(20)]
+    states = [d[0] for d in seen if d]
+    assert any(s.probing for s in states) and any(s.saturated for s in states)
+    assert states[-1].pinned_ratio == pytest.approx(0.8, abs=0.03)
+    from prometheus_client import generate_latest
+
+    text = generate_latest(metrics.registry).decode()
+    assert 'viresad_domain_pinned_ratio{domain="g"}' in text
+    assert 'viresad_domain_guard_probing{domain="g"}' in text

@@ -11,9 +11,11 @@ percent of one pCPU), acting only where the cap in force is known (the daemon; a
 trace has no cap that censored it, so the guard leaves replay as it was):
 
 1. pinned     p(k) = y(k) >= t x cap(k) and the interval's 1-s samples are flat
-              (usage_std <= guard_flat x cap; unknown std counts as flat), or the backend's
+              (usage_std <= guard_flat x cap; unknown std, as with one sample per interval,
+              counts as flat), or the backend's
               throttled share >= throttle_threshold. t = r - guard_margin once r is known
               (the domain's own, else the host's median), guard_min_ratio before.
+              Where the backend counts throttling, only the counters decide.
 2. probe      a pinned domain, not backing off, with room below a_max gets
               a(k+1) >= guard_growth x cap(k) (geometric; caps.py bounds it at 100 x vCPUs).
 3. outcome    one interval later: usage followed the cap up (rose by at least
@@ -169,7 +171,9 @@ class Guard:
                 if throttled is None
                 else np.nan_to_num(throttled, nan=0.0) >= par["throttle_threshold"]
             )
-        at_ratio = (y >= threshold * safe_cap) & flat
+        # where the backend counts throttling (cgroup), the counters say it: no guessing
+        counted = False if throttled is None else np.isfinite(throttled)
+        at_ratio = (y >= threshold * safe_cap) & flat & ~counted
         pinned = known & (at_ratio | throttling)
         # what the saturated gauge shows: pinned beyond doubt (usage at the cap itself, a
         # learned r, throttling, or a probe that usage followed), not merely suspected
@@ -180,7 +184,8 @@ class Guard:
         risen = (y > self.fail_usage[rows] + par["guard_margin"] * safe_cap) | at_cap
         # step 2b: a flat domain whose probe failed, r unknown, is held out of the zone where
         # pinned and unpinned read alike, so a later pin shows (its usage enters the zone)
-        held = known & flat & np.isfinite(self.fail_usage[rows]) & ~np.isfinite(ratio)
+        held = known & flat & ~counted & np.isfinite(self.fail_usage[rows])
+        held &= ~np.isfinite(ratio)
         floor = np.where(held, y / np.maximum(threshold - par["guard_margin"], 0.05), 0.0)
         return GuardStep(
             self,
