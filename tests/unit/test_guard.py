@@ -126,7 +126,7 @@ def test_probe_raises_the_cap_geometrically_and_learns_the_ratio():
     r = step(bank, s, 60.0, 100.0, std=3.0)  # not pinned any more: handed back
     assert not r.probing[0]
     assert r.prediction[0] >= 60.0  # the censored update: demand >= what was seen
-    assert r.allocation[0] == pytest.approx(100.0)  # 60 / 0.8 / 0.7 > a_max
+    assert r.allocation[0] == pytest.approx(100.0)  # 60 / (0.7 - 2 x 0.05) = a_max
 
 
 def test_a_failed_probe_backs_off_and_holds_the_cap_out_of_the_zone():
@@ -152,15 +152,15 @@ def test_throttling_is_saturation_below_the_ratio():
 def test_the_host_prior_serves_domains_that_never_probed():
     bank = SisoBank()
     slots = np.array([bank.add(FilterParams(filter="last")) for _ in range(3)])
-    y = np.array([35.0, 35.0, 10.0])
-    caps = np.array([50.0, 50.0, 40.0])
+    y = np.array([35.0, 35.0, 30.0])
+    caps = np.array([50.0, 50.0, 60.0])
     std = np.array([0.0, 0.0, 3.0])
     bank.step(slots, y, caps, usage_std=std)
-    r = bank.step(slots, np.array([52.0, 52.0, 10.0]), np.array([75.0, 75.0, 40.0]), usage_std=std)
+    r = bank.step(slots, np.array([52.0, 52.0, 30.0]), np.array([75.0, 75.0, 60.0]), usage_std=std)
     assert r.pinned_ratio[:2] == pytest.approx([0.7, 0.7])
     assert bank.guard.host_ratio() == pytest.approx(0.7)
-    # the third domain learnt nothing itself, yet its allocation is scaled by the host's r
-    assert r.allocation[2] == pytest.approx(max(10.0 / 0.8 / 0.7, 20.0))
+    # the third domain learnt nothing itself, yet it is kept apart by the host's r
+    assert r.allocation[2] == pytest.approx(r.prediction[2] / (0.7 - 0.1))  # not x / 0.8
 
 
 def test_no_cap_known_is_the_paper_exactly():

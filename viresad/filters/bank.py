@@ -307,8 +307,8 @@ class SisoBank:
         # 4. allocate a(k+1), eq. (stoch4), with adaptive's headroom c and move limits
         c = adapt.headroom(p["c"], x_prior, y)
         alloc = adapt.shape(allocate(prediction, y, c, p["a_min"], p["a_max"], self.floor[s]))
-        if guard is not None:  # guard.py steps 5 and 2: scale by 1/r, probe
-            alloc = guard.allocate(alloc, prediction / c, p)
+        if guard is not None:  # guard.py steps 5 and 2: keep apart from pinned, probe
+            alloc = guard.allocate(alloc, prediction, p)
 
         self.x_prior[s], self.p_prior[s], self.p_post[s] = prediction, p_next, p_post
         self.alloc[s] = alloc
@@ -478,7 +478,7 @@ class MimoGroup:
         # 4. allocate a(k+1), eq. (stoch4)
         self.alloc = allocate(x, y, p.c, p.a_min, p.a_max, p.floor_at_usage)
         if guard is not None:  # guard.py steps 5 and 2, per member
-            self.alloc = guard.allocate(self.alloc, x / p.c, self._guard_par)
+            self.alloc = guard.allocate(self.alloc, x, self._guard_par)
         result = StepResult(
             in_force,
             x.copy(),

@@ -26,8 +26,10 @@ trace has no cap that censored it, so the guard leaves replay as it was):
 4. bound      while pinned (or after a probe that was followed), demand >= y: the filter's
               posterior is raised to y (a censored update), so the hand-back starts from
               above the demand, not from the censored history.
-5. scale      once r is known, a(k+1) = filter allocation / r: a domain that reads r x its
-              cap gets headroom on what it can actually use; then [a_min, a_max].
+5. separate   once r is known, a(k+1) >= x(k+1|k) / (r - 2 guard_margin): an unpinned
+              domain then reads at most r - 2 margin of its cap, a margin below the pinned
+              test, so it never looks pinned (the paper's x / c where r - 2 margin >= c:
+              no change on a host whose pinned domains read their cap); then [a_min, a_max].
 
 `guard: off` leaves the paper's filters exactly as specified. The same Guard serves the
 SISO bank (one row per slot) and each MIMO group (one row per member).
@@ -195,7 +197,7 @@ class Guard:
             followed,
             throttling,
             safe_cap,
-            np.nan_to_num(ratio, nan=1.0),
+            ratio,
             y,
             sure,
             risen,
@@ -214,7 +216,7 @@ class GuardStep:
     followed: np.ndarray  # step 3: the probe in flight was followed
     throttling: np.ndarray | bool
     cap: np.ndarray  # the cap in force (1 where unknown)
-    ratio: np.ndarray  # r used to scale the allocation (1 where unknown)
+    ratio: np.ndarray  # the domain's r, else the host's (NaN where neither is known)
     usage: np.ndarray
     sure: np.ndarray  # pinned beyond doubt (the saturated gauge)
     risen: np.ndarray  # usage rose past the level of the last failed probe
@@ -225,14 +227,18 @@ class GuardStep:
         return np.where(self.pinned | self.followed, np.maximum(x, y), x)
 
     def allocate(
-        self, alloc: np.ndarray, wanted: np.ndarray, par: Mapping[str, np.ndarray]
+        self, alloc: np.ndarray, prediction: np.ndarray, par: Mapping[str, np.ndarray]
     ) -> np.ndarray:
-        """Steps 5 and 2 on the filter's allocation; `wanted` is its unbounded part,
-        prediction / c, which step 5 scales (NaN stays NaN: the cap path refuses it)."""
+        """Steps 5 and 2 on the filter's allocation, from the filter's prediction x(k+1|k)
+        (NaN stays NaN: the cap path refuses it)."""
         g = self.guard
         a_min, a_max = par["a_min"], par["a_max"]
+        # step 5: a demand of x reads x / a of its cap a; keep that below r - 2 margin, a
+        # margin under the pinned test, so an unpinned domain never looks pinned
+        apart = np.maximum(self.ratio - 2.0 * par["guard_margin"], 0.05)
         with np.errstate(invalid="ignore"):
-            scaled = np.maximum(alloc, np.maximum(wanted / self.ratio, self.floor))
+            separated = np.where(np.isfinite(self.ratio), prediction / apart, 0.0)
+            scaled = np.maximum(alloc, np.maximum(separated, self.floor))
         scaled = np.where(self.known, scaled, alloc)
         room = self.cap < a_max * (1.0 - 1e-9)
         may = (g.interval >= g.backoff_until[self.rows]) | self.risen
