@@ -119,22 +119,25 @@ def _siso(batch: Batch, filter_name: str, params_for: ParamsFor) -> ReplayRun:
 def _siso_grid(
     batch: Batch, filter_name: str, bank: SisoBank, slots: np.ndarray, k: int
 ) -> ReplayRun:
-    """The same steps on a D x K grid: interval j is column j (transposed once, so each
-    step reads and writes contiguous rows instead of scattering)."""
+    """The same steps on a D x K grid: interval j is column j of the row-major (domain,
+    interval) arrays, read and written in place (strided; no sort, no scatter, no copy)."""
     d = len(batch.names)
-    cols = lambda a: None if a is None else np.ascontiguousarray(a.reshape(d, k).T)  # noqa: E731
-    usage, umax, ustd = cols(batch.usage_pct), cols(batch.usage_max), cols(batch.usage_std)
-    out = np.empty((3, k, d))
+    grid = lambda a: None if a is None else a.reshape(d, k)  # noqa: E731
+    usage, umax, ustd = grid(batch.usage_pct), grid(batch.usage_max), grid(batch.usage_std)
+    out = np.empty((3, d, k))
     for j in range(k):
         step = bank.step(
             slots,
-            usage[j],
-            usage_max=None if umax is None else umax[j],
-            usage_std=None if ustd is None else ustd[j],
+            usage[:, j],
+            usage_max=None if umax is None else umax[:, j],
+            usage_std=None if ustd is None else ustd[:, j],
         )
-        out[0, j], out[1, j], out[2, j] = step.prediction, step.allocation, step.allocation_in_force
-    back = [np.ascontiguousarray(out[i].T).reshape(-1) for i in range(3)]
-    return ReplayRun(filter_name, back[0], back[1], back[2])
+        out[0, :, j], out[1, :, j], out[2, :, j] = (
+            step.prediction,
+            step.allocation,
+            step.allocation_in_force,
+        )
+    return ReplayRun(filter_name, out[0].reshape(-1), out[1].reshape(-1), out[2].reshape(-1))
 
 
 def _oracle(batch: Batch, params_for: ParamsFor) -> ReplayRun:
