@@ -24,13 +24,12 @@ from viresad.lab.testbed.client import (
 )
 from viresad.lab.testbed.run import (
     pid_alive,
-    rate_factor,
     run_testbed,
     schedule,
     testbed_unavailable_reason,
 )
 from viresad.params import FilterParams
-from viresad.workloads import WL1, WL2
+from viresad.workloads import WL1
 
 IDS = {"users": 50, "items": 40, "categories": 5, "regions": 7}
 
@@ -295,19 +294,6 @@ def test_schedule_scales_the_papers_clients():
     assert target(50) == 600 and target(124) == 600 and target(125) == 350
     assert target(150) == 600 and target(225) == 350
     assert schedule("wl1", 1.0)(60) == 1200
-
-
-def test_rate_factor_only_for_a_bursty_workload():
-    assert rate_factor(WL1, 1) is None
-    factor = rate_factor(WL2, 1)
-    again = rate_factor(WL2, 1)
-    xs = [factor(s) for s in range(10_000)]
-    assert xs[:50] == [again(s) for s in range(50)]  # deterministic per seed
-    assert statistics.fmean(xs) == pytest.approx(1.0, abs=0.02)  # mean one
-    assert statistics.pstdev(math.log(x) for x in xs) == pytest.approx(
-        WL2.burstiness_sigma, rel=0.03
-    )
-    assert factor(-3) == xs[0] and factor(10_000) == xs[0]  # clamped and wrapped
 
 
 def test_oracle_and_unknown_controllers_are_refused():

@@ -313,8 +313,7 @@ class ClientEmulator:
     each thinking `think_mean_s` on average.
 
     A client whose index is no longer below the target stops after its current think or
-    request. `think_model` is the workload's (THINK_SAMPLERS). `rate_factor(second)`
-    (a workload's burstiness; 1 by default) divides the think times drawn in that second.
+    request. `think_model` is the workload's (THINK_SAMPLERS).
     """
 
     def __init__(
@@ -330,7 +329,6 @@ class ClientEmulator:
         table: TransitionTable | None = None,
         think_max_s: float = THINK_MAX_S,
         timeout_s: float = 60.0,
-        rate_factor: Callable[[int], float] | None = None,
         now: Callable[[], float] = time.monotonic,
     ) -> None:
         self.host, self.port, self.target, self.ids = host, port, target, ids
@@ -340,7 +338,6 @@ class ClientEmulator:
             raise ValueError(f"think_model must be one of {', '.join(THINK_SAMPLERS)}")
         self.think_model = think_model
         self.think_mean_s, self.think_max_s, self.timeout_s = think_mean_s, think_max_s, timeout_s
-        self.rate_factor = rate_factor or (lambda _s: 1.0)
         self.now = now
         self.requests: list[Request] = []
         self.active: list[tuple[float, int]] = []  # (clock, running clients) every second
@@ -360,8 +357,7 @@ class ClientEmulator:
         while True:
             # RUBiS's order: draw the next page, wait that move's think time, request it
             state = session.next_state()
-            factor = self.rate_factor(int(self.now() - self.t0))
-            await asyncio.sleep(think.before(session) / max(factor, 1e-3))
+            await asyncio.sleep(think.before(session))
             if index >= self._target_now:
                 return
             path = session.url(state)

@@ -24,9 +24,8 @@
 
 Client schedule: the workload's (viresad.workloads; the paper's 700 clients, +500 during
 samples 10-25 and 30-45), times `scale` (see DEFAULT_SCALE and README.md here), think time
-TPC-W's (the workload's mean, 7 s, truncated at 70 s). A bursty workload (WL2) adds the
-simulated host's burstiness to the request rate: think times drawn in a second are divided
-by the workload's mean-one lognormal factor of that second (`rate_factor`).
+by the workload's `think_model` (viresad.workloads; client.THINK_SAMPLERS): WL1 TPC-W's,
+min(Exp(7 s), 70 s); WL2 the RUBiS transition table's per-page waiting times.
 
 Metrics exactly as the simulated experiment: per 5-s control interval, the mean response
 time of the requests completed in it (status 200; nan if none completed: such a window
@@ -69,7 +68,7 @@ from viresad.lab.results import INTERVAL_S, TIERS, Summary, summarize, tier_colu
 from viresad.loop import ControlLoop
 from viresad.metrics import Metrics, Snapshot
 from viresad.params import FILTERS, FilterParams
-from viresad.workloads import WORKLOADS, Workload
+from viresad.workloads import WORKLOADS
 
 from .client import ClientEmulator, Request, window_metrics
 from .db import PostgresCluster, Sizes, find_pg_bin, free_port, generate
@@ -362,15 +361,6 @@ def schedule(workload: str, scale: float) -> Callable[[float], int]:
     return target
 
 
-def rate_factor(wl: Workload, seed: int) -> Callable[[int], float] | None:
-    """The workload's burstiness factor of each second (None without burstiness)."""
-    if not wl.burstiness_sigma:
-        return None
-    rng = np.random.default_rng(seed + 7_777)
-    factors = wl.burst_factor(rng.standard_normal(10_000))
-    return lambda second: float(factors[max(0, second) % len(factors)])
-
-
 def run_testbed(
     controller: str,
     workload: str,
@@ -481,8 +471,7 @@ def run_testbed(
                 seed=seed,
                 timeout_s=REQUEST_TIMEOUT_S,
                 think_mean_s=wl.think_s,
-                think_model=getattr(wl, "think_model", "exponential"),
-                rate_factor=rate_factor(wl, seed),
+                think_model=wl.think_model,
             )
             t0 = time.monotonic()
             loop_thread = threading.Thread(
