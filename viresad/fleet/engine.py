@@ -66,7 +66,9 @@ def _copies(bank: SisoBank, slot: int, n: int, params: FilterParams) -> np.ndarr
     end = start + n
     if not COPY_SLOTS or bank._free or end > bank.capacity:
         return np.array([bank.add(params) for _ in range(n)], dtype=np.int64)
-    arrays = [v for v in vars(bank).values() if isinstance(v, np.ndarray)]
+    # every per-slot array: the bank's, its parameter arrays, its helpers' (guard.py's)
+    owners = [bank, *(v for v in vars(bank).values() if hasattr(v, "__dict__"))]
+    arrays = [v for o in owners for v in vars(o).values() if isinstance(v, np.ndarray)]
     for arr in [*arrays, *bank.par.values()]:
         if arr.shape[:1] == (bank.capacity,):
             arr[start:end] = arr[slot]
