@@ -47,6 +47,7 @@ MIN_RISE = 1.02  # a probe whose cap rose less than 2 % (at a bound) tells nothi
 BACKOFF_MIN = 4  # intervals without a probe after a failed one; doubles each time
 BACKOFF_MAX = 64  # 5.3 minutes at 5 s
 LEARN_WEIGHT = 0.5  # weight of a new pinned reading in r's running mean
+HOST_EVERY = 12  # intervals between recomputations of the host's r (1 min at 5 s)
 
 # The FilterParams fields the guard reads, one array each (bank.py's _PARAM_FIELDS has them).
 PARAM_FIELDS = (
@@ -72,6 +73,7 @@ class Guard:
         self.fail_usage = np.full(capacity, np.inf)  # usage at the last failed probe
         self.interval = 0
         self._host_ratio = np.nan  # median of the learned r's: the prior of the others
+        self._host_at = 0  # interval of its last recomputation
         self._host_stale = False
 
     def grow(self, capacity: int) -> None:
@@ -104,10 +106,14 @@ class Guard:
         self._host_stale = True
 
     def host_ratio(self) -> float:
-        if self._host_stale:
+        """The median of the learned r's, recomputed at most every HOST_EVERY intervals once
+        known (a host fact that moves slowly; the median of 10,000 r's costs ~2 ms)."""
+        due = not np.isfinite(self._host_ratio) or self.interval - self._host_at >= HOST_EVERY
+        if self._host_stale and due:
             learned = self.ratio[np.isfinite(self.ratio)]
             self._host_ratio = float(np.median(learned)) if len(learned) else np.nan
             self._host_stale = False
+            self._host_at = self.interval
         return self._host_ratio
 
     def start(
