@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 from viresad.config import Config
@@ -80,28 +81,38 @@ def run_replay(args: argparse.Namespace, filters: list[str], plan: Config) -> in
         raise TraceError("--engine dask: MIMO groups are replayed by the local engine only")
     if len(args.trace) > 1 and args.out and Path(args.out).suffix:
         raise TraceError(f"--out {args.out}: several traces are written into a directory")
-    results = []
     for trace in args.trace:
         check_input(trace)
-        if args.engine == "dask":
-            from viresad.fleet.dask_engine import replay_dask
+    if args.engine == "dask":
+        from viresad.fleet.dask_engine import replay_dask
 
-            out = _out_for(args, trace, "dir")
-            result = replay_dask(
+        results = [
+            replay_dask(
                 trace,
                 filters,
                 plan.params_for,
-                out,
+                _out_for(args, trace, "dir"),
                 args.scheduler,
                 args.workers,
                 args.batch_domains,
             )
-        else:
+            for trace in args.trace
+        ]
+    else:
+
+        def one(trace: str):
             out = _out_for(args, trace, "csv")
-            result = replay_local(
+            return replay_local(
                 trace, filters, plan.params_for, plan.groups, out, args.batch_domains
             )
-        results.append(result)
+
+        # two traces at a time: one's Arrow reading and writing (which release the GIL)
+        # overlaps the other's filter steps; results in the order given
+        if len(args.trace) == 1:  # in this thread (numpy's errstate is per thread)
+            results = [one(args.trace[0])]
+        else:
+            with ThreadPoolExecutor(max_workers=2) as pool:
+                results = list(pool.map(one, args.trace))
     docs = [
         {
             "trace": r.path,

@@ -201,18 +201,25 @@ def _csv_chunks(path: Path) -> Iterator[pa.RecordBatch]:
         unique.append(h if h not in seen else f"{h}\x00{seen[h]}")
         seen[h] = seen.get(h, 0) + 1
     raw = _raw_stream(path)
+    read_options = pacsv.ReadOptions(
+        column_names=unique, skip_rows=1, block_size=_READ_BLOCK, use_threads=True
+    )
+    convert_options = pacsv.ConvertOptions(
+        column_types={c: _TYPES[c] for c in wanted}, include_columns=wanted
+    )
+    if os.fstat(raw.fileno()).st_size <= WHOLE_BYTES // 4:
+        # small: the bytes at once, parsed by the multi-threaded reader (the streaming one
+        # parses a block at a time: twice the time of a PlanetLab day)
+        with raw:
+            data: pa.NativeFile = pa.BufferReader(raw.read())
+        if path.suffix == ".gz":
+            data = pa.BufferReader(pa.CompressedInputStream(data, "gzip").read())
+        yield from pacsv.read_csv(data, read_options, convert_options=convert_options).to_batches()
+        return
     stream: pa.NativeFile = pa.PythonFile(raw, mode="r")
     if path.suffix == ".gz":
         stream = pa.CompressedInputStream(stream, "gzip")
-    reader = pacsv.open_csv(
-        stream,
-        read_options=pacsv.ReadOptions(
-            column_names=unique, skip_rows=1, block_size=_READ_BLOCK, use_threads=True
-        ),
-        convert_options=pacsv.ConvertOptions(
-            column_types={c: _TYPES[c] for c in wanted}, include_columns=wanted
-        ),
-    )
+    reader = pacsv.open_csv(stream, read_options=read_options, convert_options=convert_options)
     try:
         yield from reader
     finally:
