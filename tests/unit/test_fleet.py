@@ -241,3 +241,40 @@ def test_progress_bar_only_on_a_terminal(tmp_path, capsys, monkeypatch):
     monkeypatch.setattr(sys.stderr, "isatty", lambda: True, raising=False)
     assert main(["replay", str(src), "--batch-domains", "2"]) == 0
     assert "domains" in capsys.readouterr().err
+
+
+def test_a_large_csv_streams_and_names_rows(tmp_path, monkeypatch, capsys):
+    """Past the size limits (lowered here): Arrow's streaming reader, and problems named by
+    data row rather than by the plain reader's line."""
+    import viresad.fleet.io as fio
+
+    src = _fleet_like(tmp_path, n_domains=6)
+    gz = tmp_path / "big.csv.gz"
+    gz.write_bytes(gzip.compress(src.read_bytes()))
+    whole = replay_local(src, ALL, params, out=tmp_path / "a.csv", batch_domains=0)
+    monkeypatch.setattr(fio, "WHOLE_BYTES", 16)
+    monkeypatch.setattr(fio, "EXACT_BYTES", 16)
+    monkeypatch.setattr(fio, "_READ_BLOCK", 1 << 10)  # many chunks
+    monkeypatch.setattr(fio, "BATCH_DOMAINS", 4)
+    for path in (src, gz):
+        got = replay_local(path, ALL, params, out=tmp_path / "b.csv")
+        assert (tmp_path / "b.csv").read_bytes() == (tmp_path / "a.csv").read_bytes()
+        assert [s.shortfall for s in got.summaries] == [s.shortfall for s in whole.summaries]
+    bad = tmp_path / "bad.csv"
+    lines = src.read_text().splitlines()
+    lines[50] = lines[50].rsplit(",", 1)[0] + ",-4"
+    bad.write_text("\n".join(lines) + "\n")
+    assert main(["replay", str(bad), "--out", str(tmp_path / "c.csv")]) == 2
+    err = capsys.readouterr().err
+    assert f"{bad}: row 50: negative usage -4" in err and err.count("\n") == 1
+    assert not (tmp_path / "c.csv").exists()
+
+
+def test_what_the_plain_reader_accepts_is_accepted(tmp_path):
+    """Lines of blanks, which Arrow's parser refuses, are skipped as the plain reader does."""
+    path = tmp_path / "t.csv"
+    path.write_text("time,domain,usage\n5,a,3\n   \n , , \n10,a,4\n")
+    old, new = tmp_path / "old.csv", tmp_path / "new.csv"
+    _plain(path, ALL, old)
+    replay_local(path, ALL, params, out=new)
+    assert new.read_bytes() == old.read_bytes()

@@ -419,16 +419,23 @@ def _batches(
             yield flush(None)
             produced = True
     except _RowProblem as problem:
-        if exact:
-            read_trace(path)  # the plain reader tells it with its line (same message)
+        if exact and not produced:  # the plain reader says it with its line, same words
+            yield _plain_batch(path)  # ... or reads what it accepts (an edge Arrow refuses)
+            return
         raise TraceError(f"{where}: row {problem.row + 1}: {problem.text}") from None
     except (pa.ArrowInvalid, pa.ArrowTypeError, OSError, EOFError, zlib.error) as exc:
-        if exact:
-            read_trace(path)  # raises the plain reader's message (file:line: problem)
+        if exact and not produced:
+            yield _plain_batch(path)
+            return
         what = "cannot read" if isinstance(exc, OSError) else "not a readable CSV trace"
         raise TraceError(f"{where}: {what}: {_one_line(exc)}") from exc
     if not produced:
         raise TraceError(f"{where}: no data rows after the header")
+
+
+def _plain_batch(path: Path) -> Batch:
+    """The plain reader's trace (it raises, file:line: problem, on what it refuses)."""
+    return Batch.from_trace(read_trace(path))
 
 
 def _first_problem(batch: Batch) -> tuple[int, str] | None:
