@@ -18,7 +18,7 @@ from viresad.fleet.io import Batch, iter_batches  # noqa: E402
 from viresad.fleet.run import replay_local  # noqa: E402
 from viresad.params import FilterParams  # noqa: E402
 from viresad.replay import replay, summarize, write_runs_csv  # noqa: E402
-from viresad.trace import read_trace  # noqa: E402
+from viresad.trace import TraceError, read_trace  # noqa: E402
 
 TRACE = DATA / "two-tier.csv"
 ALL = ["kalman", "hinf", "mcckf", "last", "oracle", "adaptive"]
@@ -278,3 +278,25 @@ def test_what_the_plain_reader_accepts_is_accepted(tmp_path):
     _plain(path, ALL, old)
     replay_local(path, ALL, params, out=new)
     assert new.read_bytes() == old.read_bytes()
+
+
+def test_parquet_datasets_by_url(tmp_path):
+    """file:// through pyarrow's filesystems; memory:// through fsspec's (object storage,
+    s3:// or gs://, takes the same paths)."""
+    from viresad.fleet.generate import write as generate
+
+    generate(tmp_path / "in", domains=30, intervals=24, seed=2, part_domains=10)
+    ref = replay_local(tmp_path / "in", ALL, params)
+    got = replay_local(f"file://{tmp_path / 'in'}", ALL, params)
+    assert got.summaries == ref.summaries and got.domains == 30
+    fsspec = pytest.importorskip("fsspec")
+    mem = fsspec.filesystem("memory")
+    for f in sorted((tmp_path / "in").iterdir()):
+        mem.pipe(f"/fleet-test/in/{f.name}", f.read_bytes())
+    try:
+        got = replay_local("memory://fleet-test/in", ALL, params)
+        assert got.summaries == ref.summaries
+        with pytest.raises(TraceError, match="not found"):
+            replay_local("memory://fleet-test/nothing", ALL, params)
+    finally:
+        mem.rm("/fleet-test", recursive=True)

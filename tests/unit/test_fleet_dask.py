@@ -53,3 +53,12 @@ def test_a_bad_part_is_one_line_and_nothing_is_written(dataset, capsys):
     err = capsys.readouterr().err
     assert err.startswith("viresad: error: ") and err.count("\n") == 1
     assert not out.exists() and not [p for p in dataset.iterdir() if "bad-out" in p.name]
+
+
+def test_dask_reads_a_dataset_by_url(dataset, capsys):
+    flags = ["--compare", "kalman", "--format", "json"]
+    assert main(["replay", str(dataset / "in"), *flags]) == 0
+    local = json.loads(capsys.readouterr().out)
+    assert main(["replay", f"file://{dataset / 'in'}", *flags, "--engine", "dask"]) == 0
+    got = json.loads(capsys.readouterr().out)
+    assert got["filters"] == local["filters"] and got["domains"] == 120

@@ -45,7 +45,8 @@ def _needs_arrow(args: argparse.Namespace) -> bool:
     if args.engine == "dask" or args.batch_domains is not None:
         return True
     outs = [args.out] if getattr(args, "out", None) else []
-    return any(str(p).endswith(".parquet") or Path(p).is_dir() for p in [*args.trace, *outs])
+    paths = [*args.trace, *outs]
+    return any("://" in str(p) or str(p).endswith(".parquet") or Path(p).is_dir() for p in paths)
 
 
 def wanted(args: argparse.Namespace) -> bool:

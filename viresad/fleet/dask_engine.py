@@ -15,7 +15,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from viresad.fleet.engine import ParamsFor
-from viresad.fleet.io import iter_batches, parts_of
+from viresad.fleet.io import is_dir, is_url, iter_batches, parts_of
 from viresad.fleet.run import FleetResult, PartResult, finish, frontier_part, run_part
 from viresad.fleet.write import RunWriter, parquet_table, write_part
 from viresad.trace import TraceError
@@ -47,9 +47,9 @@ def _client(scheduler: str | None, workers: int):
     return Client(cluster), cluster
 
 
-def _tasks(path: Path) -> list[tuple[str, str | None]]:
+def _tasks(path: Path | str) -> list[tuple[str, str | None]]:
     """(label, part) per task: a directory's files, or the one file."""
-    if path.is_dir():
+    if is_dir(path):
         return [(f"{i:05d}", str(f)) for i, f in enumerate(parts_of(path))]
     return [("00000", None)]
 
@@ -63,7 +63,7 @@ def _replay_task(
     batch_domains: int | None,
     out_dir: str | None,
 ) -> PartResult:
-    batches = iter_batches(path, batch_domains, part=Path(part) if part else None)
+    batches = iter_batches(path, batch_domains, part=_part(part))
 
     def emit(batch, runs, j):
         write_part(parquet_table(batch, runs), Path(out_dir) / f"part-{label}-{j:05d}.parquet")
@@ -79,8 +79,12 @@ def _frontier_task(
     knobs: dict,
     batch_domains: int | None,
 ) -> PartResult:
-    batches = iter_batches(path, batch_domains, part=Path(part) if part else None)
+    batches = iter_batches(path, batch_domains, part=_part(part))
     return frontier_part(batches, filters, params_for, knobs)
+
+
+def _part(part: str | None) -> Path | str | None:
+    return part if part is None or is_url(part) else Path(part)
 
 
 def _gather(client, futures) -> list:
@@ -104,8 +108,8 @@ def replay_dask(
     workers: int,
     batch_domains: int | None,
 ) -> FleetResult:
-    path = Path(trace)
-    if batch_domains == 0 and path.is_dir():
+    path = trace if is_url(trace) else Path(trace)
+    if batch_domains == 0 and is_dir(path):
         raise TraceError("--engine dask replays a dataset part by part: not --batch-domains 0")
     writer = RunWriter(str(out).rstrip("/") + "/", filters) if out else None
     client, cluster = _client(scheduler, workers)
@@ -151,7 +155,7 @@ def frontier_dask(
     from viresad.fleet.frontier import points
     from viresad.fleet.run import frontier_points
 
-    path = Path(trace)
+    path = trace if is_url(trace) else Path(trace)
     client, cluster = _client(scheduler, workers)
     try:
         futures = [

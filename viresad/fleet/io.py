@@ -25,6 +25,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.csv as pacsv
 import pyarrow.dataset as ds
+import pyarrow.fs as pafs
 
 from viresad import trace as plain
 from viresad.trace import OPTIONAL, REQUIRED, Trace, TraceError, read_trace
@@ -77,14 +78,61 @@ class Batch:
         )
 
 
+def is_url(path: str | Path) -> bool:
+    """s3://, gs://, hdfs://, file://...: a Parquet dataset read through a filesystem of
+    pyarrow's, or of fsspec's (when installed) for the schemes pyarrow does not know."""
+    return "://" in str(path)
+
+
+def _url_fs(url: str) -> tuple[pafs.FileSystem, str]:
+    try:
+        return pafs.FileSystem.from_uri(url)
+    except (pa.ArrowInvalid, pa.ArrowNotImplementedError, ValueError) as exc:
+        try:
+            import fsspec
+        except ImportError:
+            raise TraceError(f"{url}: {_one_line(exc)} (fsspec may know the scheme)") from None
+        try:
+            fs, root = fsspec.core.url_to_fs(url)
+        except (ValueError, ImportError, OSError) as err:  # unknown scheme, backend missing
+            raise TraceError(f"{url}: {_one_line(err)}") from None
+        return pafs.PyFileSystem(pafs.FSSpecHandler(fs)), root
+
+
+def _url_prefix(url: str) -> str:
+    return url[: url.index("://") + 3]
+
+
+def is_dir(path: str | Path) -> bool:
+    if not is_url(path):
+        return Path(path).is_dir()
+    fs, root = _url_fs(str(path))
+    return fs.get_file_info(root).type == pafs.FileType.Directory
+
+
 def is_parquet(path: str | Path) -> bool:
-    p = Path(path)
-    return p.suffix == ".parquet" or p.is_dir()
+    return is_url(path) or Path(path).suffix == ".parquet" or Path(path).is_dir()
 
 
-def parts_of(path: str | Path) -> list[Path]:
+def parts_of(path: str | Path) -> list:
     """The files of an input, in a fixed order: the file itself, or a directory's
-    .parquet files (recursively: hive partitions such as domain=web/), sorted by path."""
+    .parquet files (recursively: hive partitions such as domain=web/), sorted by path.
+    Local paths are Paths; the parts of a URL are URLs (str)."""
+    if is_url(path):
+        url = str(path)
+        fs, root = _url_fs(url)
+        info = fs.get_file_info(root)
+        if info.type == pafs.FileType.NotFound:
+            raise TraceError(f"{url}: cannot open: not found")
+        if info.type != pafs.FileType.Directory:
+            return [url]
+        found = fs.get_file_info(pafs.FileSelector(root, recursive=True))
+        names = sorted(
+            i.path for i in found if i.type == pafs.FileType.File and i.path.endswith(".parquet")
+        )
+        if not names:
+            raise TraceError(f"{url}: a directory with no .parquet file")
+        return [_url_prefix(url) + n for n in names]
     p = Path(path)
     if not p.is_dir():
         return [p]
@@ -95,6 +143,12 @@ def parts_of(path: str | Path) -> list[Path]:
 
 
 def input_bytes(path: str | Path) -> int:
+    if is_url(path):
+        total = 0
+        for part in parts_of(path):
+            fs, root = _url_fs(part)
+            total += fs.get_file_info(root).size or 0
+        return total
     return sum(f.stat().st_size for f in parts_of(path))
 
 
@@ -112,7 +166,7 @@ def iter_batches(
     run of rows, as PlanetLab's files and `viresad generate` write them).
 
     `part`: only this file of a Parquet directory `path` (a Dask task's share)."""
-    path = Path(path)
+    path = path if is_url(path) else Path(path)
     where = str(part or path)
     if batch_domains is None:
         try:
@@ -226,16 +280,23 @@ def _csv_chunks(path: Path) -> Iterator[pa.RecordBatch]:
         stream.close()
 
 
-def _parquet_chunks(path: Path, part: Path | None) -> Iterator[pa.RecordBatch]:
+def _parquet_chunks(path: Path | str, part: Path | str | None) -> Iterator[pa.RecordBatch]:
     where = str(part or path)
     files = [part] if part is not None else parts_of(path)
-    base = str(path) if path.is_dir() else None
     try:
-        for f in files:
-            _check_regular(f)
+        if is_url(path):
+            fs, base = _url_fs(str(path))
+            base = base if fs.get_file_info(base).type == pafs.FileType.Directory else None
+            names = [_url_fs(str(f))[1] for f in files]
+        else:
+            fs, base = None, (str(path) if Path(path).is_dir() else None)
+            for f in files:
+                _check_regular(Path(f))
+            names = [str(f) for f in files]
         dataset = ds.dataset(
-            [str(f) for f in files],
+            names,
             format="parquet",
+            filesystem=fs,
             partitioning="hive" if base else None,
             partition_base_dir=base,
         )

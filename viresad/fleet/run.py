@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from viresad.fleet.engine import ParamsFor, Sums, combine, replay_batch
-from viresad.fleet.io import Batch, is_parquet, iter_batches, parts_of
+from viresad.fleet.io import Batch, is_dir, is_parquet, is_url, iter_batches, parts_of
 from viresad.fleet.write import RunWriter
 from viresad.params import GroupSpec
 from viresad.replay import Summary
@@ -35,10 +35,12 @@ class FleetResult:
     deficits: list[float]  # per filter: sum max(0, usage - allocation) / sum usage
 
 
-def _batches_of(path: Path, batch_domains: int | None) -> Iterator[tuple[str, Iterator[Batch]]]:
+def _batches_of(
+    path: Path | str, batch_domains: int | None
+) -> Iterator[tuple[str, Iterator[Batch]]]:
     """(label, batches) per part: a Parquet directory part by part (as Dask maps them), a
     file (or --batch-domains 0: the whole directory) as one part."""
-    if path.is_dir() and batch_domains != 0:
+    if is_dir(path) and batch_domains != 0:
         for i, f in enumerate(parts_of(path)):
             yield f"{i:05d}", iter_batches(path, batch_domains, part=f)
     else:
@@ -101,7 +103,7 @@ def replay_local(
     out: str | Path | None = None,
     batch_domains: int | None = None,
 ) -> FleetResult:
-    path = Path(path)
+    path = path if is_url(path) else Path(path)
     if groups:  # a group's members must be in one batch: the whole trace at once
         batch_domains = 0
     writer = RunWriter(out, filters) if out else None
@@ -126,6 +128,8 @@ def replay_local(
 
 
 def check_input(path: str | Path) -> None:
+    if is_url(path):
+        return  # checked as it is read
     p = Path(path)
     if not p.exists():
         raise TraceError(f"{p}: cannot open: No such file or directory")
@@ -163,7 +167,7 @@ def frontier_local(
     """The frontier points of one trace (viresad.fleet.frontier.Point), filter by filter."""
     from viresad.fleet.frontier import points
 
-    path = Path(path)
+    path = path if is_url(path) else Path(path)
     tick, close = _progress()
     try:
         parts = [
