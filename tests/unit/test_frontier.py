@@ -82,3 +82,16 @@ def test_a_knob_value_out_of_range_exits_2(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "c=1.5" in err and err.count("\n") == 1
     assert not (tmp_path / "o").exists()
+
+
+def test_a_wide_frontier_is_replayed_in_slices_of_domains(tmp_path, monkeypatch):
+    import viresad.fleet.run as run
+    from viresad.fleet.frontier import knob_for
+
+    knobs = {"kalman": knob_for("kalman", parse_knob("c=0.6:0.9:0.1"))}
+    whole = run.frontier_local(TRACE, ["kalman"], lambda _: FilterParams(), knobs)
+    monkeypatch.setattr(run, "WIDE_DOMAINS", 4)  # one domain (of 2) per slice
+    sliced = run.frontier_local(TRACE, ["kalman"], lambda _: FilterParams(), knobs)
+    for a, b in zip(whole, sliced, strict=True):
+        assert a.shortfall == b.shortfall and a.intervals == b.intervals
+        assert a.slack == pytest.approx(b.slack, rel=1e-12)

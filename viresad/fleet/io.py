@@ -51,6 +51,22 @@ class Batch:
     def __len__(self) -> int:
         return len(self.codes)
 
+    def domains_slice(self, lo: int, hi: int) -> Batch:
+        """The rows of domains lo..hi-1 (all of them: self)."""
+        if lo == 0 and hi >= len(self.names):
+            return self
+        rows = (self.codes >= lo) & (self.codes < hi)
+        pick = lambda a: None if a is None else a[rows]  # noqa: E731
+        return Batch(
+            self.path,
+            self.time_s[rows],
+            self.codes[rows] - lo,
+            self.names[lo:hi],
+            self.usage_pct[rows],
+            pick(self.usage_max),
+            pick(self.usage_std),
+        )
+
     def to_trace(self) -> Trace:
         names = np.asarray(self.names, dtype=object)
         return Trace(

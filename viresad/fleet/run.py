@@ -20,6 +20,8 @@ from viresad.params import GroupSpec
 from viresad.replay import Summary
 from viresad.trace import TraceError
 
+WIDE_DOMAINS = 20_000  # frontier: domains x knob values replayed at once (~0.5 GB at 288)
+
 
 @dataclass
 class PartResult:
@@ -150,7 +152,11 @@ def frontier_part(
     result = PartResult({f: [] for f in filters})
     for batch in batches:
         for f in filters:
-            result.sums[f].append(frontier_batch(batch, f, params_for, knobs[f]))
+            # the batch is repeated once per knob value: keep that under WIDE_DOMAINS
+            step = max(1, WIDE_DOMAINS // len(knobs[f].values))
+            for lo in range(0, len(batch.names), step):
+                sub = batch.domains_slice(lo, lo + step)
+                result.sums[f].append(frontier_batch(sub, f, params_for, knobs[f]))
         result.names.extend(batch.names)
         if tick is not None:
             tick(len(batch.names))
