@@ -300,3 +300,13 @@ def test_parquet_datasets_by_url(tmp_path):
             replay_local("memory://fleet-test/nothing", ALL, params)
     finally:
         mem.rm("/fleet-test", recursive=True)
+
+
+def test_the_generator_writes_the_same_trace_as_csv(tmp_path):
+    from viresad.fleet.generate import write as generate
+
+    generate(tmp_path / "p", domains=12, intervals=20, seed=5, part_domains=5)
+    generate(tmp_path / "c", domains=12, intervals=20, seed=5, part_domains=5, fmt="csv")
+    a = replay_local(tmp_path / "p", ALL, params, batch_domains=0)
+    b = replay_local(tmp_path / "c" / "trace.csv.gz", ALL, params)
+    assert a.summaries == b.summaries and a.domains == b.domains == 12
