@@ -77,9 +77,15 @@ def replay(
     n = len(trace)
     prediction, allocation, in_force = np.empty(n), np.empty(n), np.empty(n)
     names = trace.domain
+    umax, ustd = trace.usage_max, trace.usage_std  # the 1-s samples' max and std, if known
     for idx in _time_blocks(trace):
         block_names = [names[i] for i in idx]
-        step = bank.step(block_names, trace.usage_pct[idx])
+        step = bank.step(
+            block_names,
+            trace.usage_pct[idx],
+            usage_max=None if umax is None else umax[idx],
+            usage_std=None if ustd is None else ustd[idx],
+        )
         if len(step.names) != len(idx):
             _missing_group_member(trace, idx, set(step.names))
         row_of = dict(zip(block_names, idx, strict=True))

@@ -310,3 +310,19 @@ def test_the_generator_writes_the_same_trace_as_csv(tmp_path):
     a = replay_local(tmp_path / "p", ALL, params, batch_domains=0)
     b = replay_local(tmp_path / "c" / "trace.csv.gz", ALL, params)
     assert a.summaries == b.summaries and a.domains == b.domains == 12
+
+
+def test_with_sample_columns_both_paths_agree(tmp_path):
+    rng = np.random.default_rng(9)
+    lines = ["time,domain,usage,usage_max,usage_std"]
+    for d in range(5):
+        for k in range(60):
+            u = rng.uniform(0, 80)
+            extra = ",," if k % 7 == 0 else f",{u + rng.uniform(0, 20):.4g},{rng.uniform(0, 9):.4g}"
+            lines.append(f"{5 * k},vm{d},{u:.4g}{extra}")
+    path = tmp_path / "s.csv"
+    path.write_text("\n".join(lines) + "\n")
+    old, new = tmp_path / "old.csv", tmp_path / "new.csv"
+    sums = _plain(path, ALL, old)
+    got = replay_local(path, ALL, params, out=new)
+    assert new.read_bytes() == old.read_bytes() and got.summaries == sums
