@@ -40,7 +40,7 @@ controller:
   max_drop: 0.5               # adaptive: a cap falls by at most this share of itself per interval
   equations: printed          # the filters' equations as printed in the paper, or as in the authors' code
   process_noise: window       # W(k) from the last `window` usage differences, or fixed: W = w0 at every interval
-  guard: probe                # probe: raise the cap of a domain pinned at it until usage stops following; off: the paper's filters exactly
+  guard: off                  # probe: raise the cap of a domain pinned at it until usage stops following; off: the paper's filters exactly
   guard_min_ratio: 0.65       # guard: usage >= this share of the cap (flat samples) may be pinned, until r is learned
   guard_margin: 0.05          # guard: once r is learned, usage >= (r - margin) x cap (flat samples) is pinned
   guard_flat: 0.05            # guard: a pinned interval's 1-s samples have a std-dev <= this share of the cap

@@ -96,7 +96,7 @@ def _parser() -> argparse.ArgumentParser:
     _add_fleet_flags(fr)
     fr.set_defaults(group=[], compare=None)
 
-    # viresad record (H14): sample like the daemon, write no cap, append a trace
+    # viresad record: sample like the daemon, write no cap, append a trace
     rec = sub.add_parser(
         "record",
         allow_abbrev=False,
@@ -129,7 +129,7 @@ def _parser() -> argparse.ArgumentParser:
         help="take the controller: parameters from this daemon config",
     )
     ex.add_argument("--out", metavar="DIR", help="write per-controller CSV, JSON and PNG here")
-    # H13b: the paper's MIMO half and parameter studies (logic in viresad/lab/experiment.py)
+    # the paper's MIMO half and parameter studies (logic in viresad/lab/experiment.py)
     ex.add_argument("--mimo", action="store_true", help="web+db as one MIMO group (theta 0.1)")
     ex.add_argument(
         "--sweep",

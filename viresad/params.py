@@ -158,7 +158,7 @@ class FilterParams:
     )
     # --- the saturation guard (filters/guard.py), every filter ---
     guard: str = setting(
-        "probe",
+        "off",
         "probe: raise the cap of a domain pinned at it until usage stops following; off: the "
         "paper's filters exactly",
         choices=("probe", "off"),

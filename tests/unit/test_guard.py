@@ -112,7 +112,7 @@ def step(bank, slots, y, cap, std=0.0):
 
 
 def test_probe_raises_the_cap_geometrically_and_learns_the_ratio():
-    bank, s = bank_of(FilterParams(filter="kalman"))
+    bank, s = bank_of(FilterParams(filter="kalman", guard="probe"))
     for _ in range(10):
         step(bank, s, 40.0, 50.0, std=3.0)  # noisy: not pinned
     r = step(bank, s, 35.0, 50.0)  # flat at 0.7 x cap: may be pinned
@@ -130,7 +130,7 @@ def test_probe_raises_the_cap_geometrically_and_learns_the_ratio():
 
 
 def test_a_failed_probe_backs_off_and_holds_the_cap_out_of_the_zone():
-    bank, s = bank_of(FilterParams(filter="last"))
+    bank, s = bank_of(FilterParams(filter="last", guard="probe"))
     r = step(bank, s, 40.0, 50.0)
     assert r.probing[0] and r.allocation[0] == pytest.approx(75.0)
     r = step(bank, s, 40.0, 75.0)  # usage did not follow: it was not pinned
@@ -143,7 +143,7 @@ def test_a_failed_probe_backs_off_and_holds_the_cap_out_of_the_zone():
 
 
 def test_throttling_is_saturation_below_the_ratio():
-    bank, s = bank_of(FilterParams(filter="mcckf"))
+    bank, s = bank_of(FilterParams(filter="mcckf", guard="probe"))
     r = bank.step(s, np.array([20.0]), np.array([50.0]), np.array([0.8]))
     assert r.saturated[0] and r.probing[0]
     assert r.allocation[0] >= 75.0
@@ -151,7 +151,7 @@ def test_throttling_is_saturation_below_the_ratio():
 
 def test_the_host_prior_serves_domains_that_never_probed():
     bank = SisoBank()
-    slots = np.array([bank.add(FilterParams(filter="last")) for _ in range(3)])
+    slots = np.array([bank.add(FilterParams(filter="last", guard="probe")) for _ in range(3)])
     y = np.array([35.0, 35.0, 30.0])
     caps = np.array([50.0, 50.0, 60.0])
     std = np.array([0.0, 0.0, 3.0])
@@ -167,7 +167,7 @@ def test_no_cap_known_is_the_paper_exactly():
     """Replay passes no cap: the guard does nothing, bit for bit."""
     rng = np.random.default_rng(7)
     ys = rng.uniform(0, 100, size=60)
-    on, s_on = bank_of(FilterParams(filter="mcckf"))
+    on, s_on = bank_of(FilterParams(filter="mcckf", guard="probe"))
     off, s_off = bank_of(FilterParams(filter="mcckf", guard="off"))
     for y in ys:
         a = on.step(s_on, np.array([y]), usage_max=np.array([y]), usage_std=np.array([0.0]))
@@ -190,20 +190,20 @@ def test_guard_off_ignores_caps_and_samples():
 
 def test_rows_are_independent_and_a_removed_slot_starts_clean():
     bank = SisoBank()
-    a, b = bank.add(FilterParams()), bank.add(FilterParams())
+    a, b = bank.add(FilterParams(guard="probe")), bank.add(FilterParams(guard="probe"))
     slots = np.array([a, b])
     bank.step(slots, np.array([35.0, 10.0]), np.array([50.0, 40.0]), usage_std=np.array([0, 3.0]))
     r = bank.step(slots, np.array([52.0, 10.0]), np.array([75.0, 40.0]))
     assert r.pinned_ratio[0] == pytest.approx(0.7) and np.isnan(r.pinned_ratio[1])
     bank.remove(a)
-    c = bank.add(FilterParams())
+    c = bank.add(FilterParams(guard="probe"))
     assert c == a
     assert np.isnan(bank.guard.ratio[c]) and np.isnan(bank.guard.probe_cap[c])
 
 
 def test_mimo_group_members_are_guarded_each():
-    group = GroupSpec("app", ("web", "db"), FilterParams(filter="kalman", theta=0.1))
-    bank = DomainBank(lambda name: FilterParams(), [group])
+    group = GroupSpec("app", ("web", "db"), FilterParams(filter="kalman", theta=0.1, guard="probe"))
+    bank = DomainBank(lambda name: FilterParams(guard="probe"), [group])
     names = ["web", "db"]
     usage = np.array([35.0, 10.0])
     r = bank.step(names, usage, np.array([50.0, 40.0]), usage_std=np.array([0.0, 3.0]))
@@ -217,7 +217,7 @@ def test_guard_costs_little_at_10000_domains_shape():
     """Vectorised: one step over 10,000 domains with every one probing gives one row each."""
     bank = SisoBank()
     n = 10_000
-    slots = np.array([bank.add(FilterParams()) for _ in range(n)])
+    slots = np.array([bank.add(FilterParams(guard="probe")) for _ in range(n)])
     y = np.full(n, 35.0)
     r = bank.step(slots, y, np.full(n, 50.0), usage_std=np.zeros(n))
     assert r.probing.shape == (n,) and r.probing.all()
@@ -264,7 +264,8 @@ def test_loop_exports_the_guard_state():
     spec = FakeDomainConfig("g", demand=demand, noise_pct=2.0, pinned_ratio=0.8)
     backend = FakeBackend(FakeConfig(domains=(spec,)), clock)
     metrics = Metrics(process=False)
-    loop = ControlLoop(Config(), backend, clock, metrics)
+    config = Config(controller=FilterParams(guard="probe"))
+    loop = ControlLoop(config, backend, clock, metrics)
     loop.start()
     seen = [interval(loop, clock).domains for _ in range(20)]
     states = [d[0] for d in seen if d]

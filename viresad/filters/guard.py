@@ -1,4 +1,5 @@
-"""The saturation guard (`guard: probe`): no domain stays trapped below its demand.
+"""The saturation guard (`guard: probe`; off by default, docs/operating.md says why): no
+domain stays trapped below its demand.
 
 The trap. A capped domain does not always read its full cap: a real host's pinned guest
 reads r x cap with r = 0.7-0.9 (scheduling granularity, steal time, accounting). With
