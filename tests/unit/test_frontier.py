@@ -43,7 +43,12 @@ def test_every_point_is_the_replay_at_that_knob_value(tmp_path, capsys):
     assert all(float(r["shortfall"]) == 0 for r in rows if r["filter"] == "oracle")
     doc = json.loads((out / "frontier.json").read_text())
     assert len(doc["points"]) == len(rows) and str(TRACE) in doc["summary"]
-    assert (out / "two-tier.png").stat().st_size > 1000
+    try:
+        import matplotlib  # noqa: F401
+    except ImportError:  # the plot extra: CSV, JSON and summary are written regardless
+        assert not (out / "two-tier.png").exists()
+    else:
+        assert (out / "two-tier.png").stat().st_size > 1000
     assert "trace:" in (out / "summary.txt").read_text()
 
 
