@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import threading
 import time
+from collections.abc import Callable, Iterator
 from typing import Protocol
 
 
@@ -60,3 +61,32 @@ class ManualClock:
         # Sleeping on a manual clock jumps it: a loop driven by it runs as fast as it can.
         if deadline_s > self._now:
             self._now = deadline_s
+
+
+def sample_deadlines(
+    clock: Clock,
+    period_s: float,
+    per_interval: int,
+    stop: threading.Event,
+    on_late: Callable[[float, int], None] | None = None,
+) -> Iterator[bool]:
+    """The daemon's schedule: yields at each sample deadline, True when that sample ends an
+    interval (every `per_interval` samples), until `stop` is set. Deadlines do not drift; a
+    deadline missed by more than a period is skipped (and reported to `on_late(late_s,
+    missed)`), not run back to back."""
+    deadline = clock.now()
+    ticks = 0
+    while not stop.is_set():
+        deadline += period_s
+        clock.sleep_until(deadline, stop)
+        if stop.is_set():
+            return
+        ticks += 1
+        yield ticks % per_interval == 0
+        late = clock.now() - deadline
+        if late > period_s:
+            missed = int(late // period_s)
+            if on_late is not None:
+                on_late(late, missed)
+            deadline += missed * period_s
+            ticks += missed

@@ -18,7 +18,7 @@ import numpy as np
 
 from viresad.backends.base import Backend, BackendError, DomainInfo
 from viresad.caps import CapWriter, ExitResult
-from viresad.clock import Clock
+from viresad.clock import Clock, sample_deadlines
 from viresad.config import Config, apply_reload
 from viresad.domains import DomainTracker
 from viresad.filters.bank import DomainBank, Estimator
@@ -183,19 +183,17 @@ class ControlLoop:
         max_intervals: int | None = None,
     ) -> None:
         self._caps.stop = stop
-        period = self.config.sample_period
-        per_interval = self.config.samples_per_interval
-        deadline = self.clock.now()
-        ticks = 0
-        while not stop.is_set():
-            deadline += period
-            self.clock.sleep_until(deadline, stop)
-            if stop.is_set():
-                break
+        schedule = sample_deadlines(
+            self.clock,
+            self.config.sample_period,
+            self.config.samples_per_interval,
+            stop,
+            self._late,
+        )
+        for ends_interval in schedule:
             try:
                 self.tick()
-                ticks += 1
-                if ticks % per_interval == 0:
+                if ends_interval:
                     snapshot = self.control_step()
                     if on_interval is not None:
                         on_interval(snapshot)
@@ -206,13 +204,10 @@ class ControlLoop:
                 if self._errors.rate_limited("loop", "internal", f"internal error: {exc!r}"):
                     log.exception("internal error in the control loop (continuing)")
                 self._domains.end_interval()
-            late = self.clock.now() - deadline
-            if late > period:
-                missed = int(late // period)
-                self.metrics.late_ticks.inc(missed)
-                log.warning("loop ran %.2f s late: %d sampling deadline(s) missed", late, missed)
-                deadline += missed * period
-                ticks += missed
+
+    def _late(self, late_s: float, missed: int) -> None:
+        self.metrics.late_ticks.inc(missed)
+        log.warning("loop ran %.2f s late: %d sampling deadline(s) missed", late_s, missed)
 
     @property
     def keeps_state(self) -> bool:

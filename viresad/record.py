@@ -31,7 +31,7 @@ from pathlib import Path
 from typing import IO
 
 from viresad.backends.base import Backend, BackendError, DomainRef
-from viresad.clock import Clock
+from viresad.clock import Clock, sample_deadlines
 from viresad.config import Config
 from viresad.domains import DomainTracker
 
@@ -181,26 +181,15 @@ class Recorder:
     def run(self, stop: threading.Event, max_intervals: int | None = None) -> None:
         """The daemon's schedule: deadlines that do not drift, one interval per
         samples_per_interval ticks; returns when `stop` is set (between intervals)."""
-        period = self.config.sample_period
-        per_interval = self.config.samples_per_interval
-        deadline = self.clock.now()
-        ticks = 0
-        while not stop.is_set():
-            deadline += period
-            self.clock.sleep_until(deadline, stop)
-            if stop.is_set():
-                break
+        schedule = sample_deadlines(
+            self.clock, self.config.sample_period, self.config.samples_per_interval, stop
+        )
+        for ends_interval in schedule:
             self.tick()
-            ticks += 1
-            if ticks % per_interval == 0:
+            if ends_interval:
                 self.end_interval()
                 if max_intervals is not None and self.intervals >= max_intervals:
                     break
-            late = self.clock.now() - deadline
-            if late > period:  # missed deadlines are skipped, not run back to back
-                missed = int(late // period)
-                deadline += missed * period
-                ticks += missed
 
 
 def record(
