@@ -156,7 +156,6 @@ class CapWriter:
         # What viresad found before its first write of each domain: on_exit restores it.
         self.state = state if state is not None else in_memory(backend.name)
         self.in_force: dict[DomainRef, int] = {}  # read (at start, every interval) or written
-        self.confirmed: set[DomainRef] = set()  # our write was read back as in force
         # The caps in force before viresad's writes since the last read-back: a read-back
         # finding one of them means a write did not apply; any other cap is someone else's.
         self._before_writes: dict[DomainRef, set[int]] = {}
@@ -209,7 +208,6 @@ class CapWriter:
     def reread(self) -> None:
         """Forget the caps in force and read them again (a dry run's were never written)."""
         self.in_force = {}
-        self.confirmed.clear()
         self._before_writes.clear()
         try:
             self.in_force.update(self.backend.read_caps())
@@ -220,7 +218,6 @@ class CapWriter:
         """A domain no longer controlled (gone, rebooted, excluded). Its state entry stays
         until a read-back shows the instance gone: an excluded domain's cap is still ours."""
         self.in_force.pop(ref, None)
-        self.confirmed.discard(ref)
         self._before_writes.pop(ref, None)
 
     def verify(self, config: Config) -> None:
@@ -234,7 +231,7 @@ class CapWriter:
         not move): it is always written again. Any other cap is someone else's: with
         respect_manual_caps that domain is left alone until restart, the cap they set
         becoming its original. (Caps that move every interval are still told apart: the
-        comparison is with the caps before the writes, not with a confirmed write.)
+        comparison is with the caps before the writes.)
         """
         now = time.monotonic()
         # Control steps sit on the interval's grid with some jitter: half an interval of
@@ -261,7 +258,6 @@ class CapWriter:
             if entry is None or not entry.written or believed is None:
                 continue  # not viresad's cap (or not known): nothing to compare
             if believed == cap:
-                self.confirmed.add(ref)
                 continue
             self.metrics.cap_mismatches.inc()
             mismatched.append(f"{ref.name} (domid {ref.domid}) {cap}, viresad wrote {believed}")
@@ -274,7 +270,6 @@ class CapWriter:
                     ref.name,
                     cap,
                 )
-            self.confirmed.discard(ref)
         if mismatched:
             self.errors.rate_limited(
                 "read_back",
@@ -452,7 +447,6 @@ class CapWriter:
                     self._idle.notify_all()
             self.metrics.cap_writes.labels("ok").inc()
             self.in_force[info.ref] = cap
-            self.confirmed.discard(info.ref)
         return ok
 
     def on_exit(

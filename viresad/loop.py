@@ -137,7 +137,6 @@ class ControlLoop:
                 measured.usage_pct,
                 cap,
                 self._domains.throttled_share(refs),
-                usage_max=measured.usage_max_pct,
                 usage_std=measured.usage_std_pct,
             )
             infos = [self._domains.info(n) for n in step.names]

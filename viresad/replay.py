@@ -77,13 +77,12 @@ def replay(
     n = len(trace)
     prediction, allocation, in_force = np.empty(n), np.empty(n), np.empty(n)
     names = trace.domain
-    umax, ustd = trace.usage_max, trace.usage_std  # the 1-s samples' max and std, if known
+    ustd = trace.usage_std  # the 1-s samples' std, if known
     for idx in _time_blocks(trace):
         block_names = [names[i] for i in idx]
         step = bank.step(
             block_names,
             trace.usage_pct[idx],
-            usage_max=None if umax is None else umax[idx],
             usage_std=None if ustd is None else ustd[idx],
         )
         if len(step.names) != len(idx):

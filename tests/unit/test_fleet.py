@@ -145,15 +145,15 @@ def test_bad_parquet_rows_are_named_by_row(tmp_path, capsys, text, message):
     assert not out.exists()
 
 
-def test_optional_columns_reach_the_bank(tmp_path, monkeypatch):
+def test_the_usage_std_column_reaches_the_bank(tmp_path, monkeypatch):
     from viresad.filters.bank import SisoBank
 
     seen = []
     step = SisoBank.step
 
-    def spy(self, slots, y, cap=None, throttled=None, usage_max=None, usage_std=None):
-        seen.append((usage_max, usage_std))
-        return step(self, slots, y, cap, throttled, usage_max=usage_max, usage_std=usage_std)
+    def spy(self, slots, y, cap=None, throttled=None, usage_std=None):
+        seen.append(usage_std)
+        return step(self, slots, y, cap, throttled, usage_std=usage_std)
 
     monkeypatch.setattr(SisoBank, "step", spy)
     path = tmp_path / "t.csv"
@@ -161,7 +161,7 @@ def test_optional_columns_reach_the_bank(tmp_path, monkeypatch):
     trace = read_trace(path)
     assert trace.usage_max[0] == 9 and np.isnan(trace.usage_std[1])
     replay_local(path, ["adaptive"], params)
-    assert [m.tolist()[0] for m, _ in seen][:1] == [9.0] and np.isnan(seen[1][1][0])
+    assert seen[0].tolist()[0] == 1.5 and np.isnan(seen[1][0])
     back = Batch.from_trace(trace).to_trace()
     assert back.domain == trace.domain and back.usage_max.tolist()[0] == 9.0
 

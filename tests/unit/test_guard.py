@@ -170,7 +170,7 @@ def test_no_cap_known_is_the_paper_exactly():
     on, s_on = bank_of(FilterParams(filter="mcckf", guard="probe"))
     off, s_off = bank_of(FilterParams(filter="mcckf", guard="off"))
     for y in ys:
-        a = on.step(s_on, np.array([y]), usage_max=np.array([y]), usage_std=np.array([0.0]))
+        a = on.step(s_on, np.array([y]), usage_std=np.array([0.0]))
         b = off.step(s_off, np.array([y]))
         assert a.allocation[0] == b.allocation[0]
         assert a.prediction[0] == b.prediction[0]

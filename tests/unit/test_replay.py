@@ -268,22 +268,21 @@ def test_a_process_without_pyarrow_replays_a_csv():
     assert "mcckf" in proc.stdout and "oracle" in proc.stdout
 
 
-def test_optional_sample_columns_reach_the_bank_in_the_plain_replay(tmp_path, monkeypatch):
+def test_the_usage_std_column_reaches_the_bank_in_the_plain_replay(tmp_path, monkeypatch):
     from viresad.filters.bank import DomainBank
 
     seen = []
     step = DomainBank.step
 
-    def spy(self, names, usage, cap=None, throttled=None, usage_max=None, usage_std=None):
-        seen.append((usage_max, usage_std))
-        return step(self, names, usage, cap, throttled, usage_max=usage_max, usage_std=usage_std)
+    def spy(self, names, usage, cap=None, throttled=None, usage_std=None):
+        seen.append(usage_std)
+        return step(self, names, usage, cap, throttled, usage_std=usage_std)
 
     monkeypatch.setattr(DomainBank, "step", spy)
     path = tmp_path / "t.csv"
     path.write_text("time,domain,usage,usage_max,usage_std\n5,a,3,9,1.5\n10,a,4,,\n")
     replay(read_trace(path), "adaptive", lambda _: FilterParams())
-    assert seen[0][0].tolist() == [9.0] and seen[0][1].tolist() == [1.5]
-    assert np.isnan(seen[1][0][0]) and np.isnan(seen[1][1][0])
+    assert seen[0].tolist() == [1.5] and np.isnan(seen[1][0])
     seen.clear()
     replay(read_trace(TRACE), "kalman", lambda _: FilterParams())
-    assert seen and all(m is None and s is None for m, s in seen)  # no such columns
+    assert seen and all(s is None for s in seen)  # no such column

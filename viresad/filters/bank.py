@@ -256,7 +256,6 @@ class SisoBank:
         y: np.ndarray,
         cap: np.ndarray | None = None,
         throttled: np.ndarray | None = None,
-        usage_max: np.ndarray | None = None,
         usage_std: np.ndarray | None = None,
     ) -> StepResult:
         """Consume one interval's mean usage `y` for each slot in `slots` (distinct).
@@ -264,8 +263,8 @@ class SisoBank:
         `cap` is the cap in force during the interval (NaN where unknown or uncapped: the
         bank's own allocation stands in, as in replay) and `throttled` the interval's
         throttled share of CFS periods (NaN where the backend does not count it); only
-        adaptive domains read them. `usage_max` and `usage_std` are the max and standard
-        deviation of the interval's 1-s samples (NaN or None where unknown).
+        adaptive domains read them. `usage_std` is the standard deviation of the interval's
+        1-s samples (NaN or None where unknown; the guard's flatness test).
         """
         s = _rows(np.asarray(slots, dtype=np.int64))
         y = np.asarray(y, dtype=float)
@@ -521,7 +520,6 @@ class Estimator(Protocol):
         usage: np.ndarray,
         cap: np.ndarray | None = None,
         throttled: np.ndarray | None = None,
-        usage_max: np.ndarray | None = None,
         usage_std: np.ndarray | None = None,
     ) -> BankStep: ...
 
@@ -577,10 +575,9 @@ class DomainBank:
         usage: np.ndarray,
         cap: np.ndarray | None = None,
         throttled: np.ndarray | None = None,
-        usage_max: np.ndarray | None = None,
         usage_std: np.ndarray | None = None,
     ) -> BankStep:
-        """One interval; `cap`, `throttled`, `usage_max` and `usage_std` as in SisoBank.step."""
+        """One interval; `cap`, `throttled` and `usage_std` as in SisoBank.step."""
         usage = np.asarray(usage, dtype=float)
         siso_idx: list[int] = []
         grouped: dict[str, dict[int, int]] = {}
@@ -598,17 +595,9 @@ class DomainBank:
         parts = []
         if len(order):
             slots = np.fromiter((self._slot[names[i]] for i in order), np.int64, len(order))
-            cap_s = None if cap is None else np.asarray(cap, dtype=float)[order]
-            throttled_s = None if throttled is None else np.asarray(throttled, dtype=float)[order]
-            max_s = None if usage_max is None else np.asarray(usage_max, dtype=float)[order]
-            std_s = None if usage_std is None else np.asarray(usage_std, dtype=float)[order]
+            cap_s, throttled_s, std_s = (_pick(a, order) for a in (cap, throttled, usage_std))
             parts.append(
-                (
-                    order,
-                    self._siso.step(
-                        slots, usage[order], cap_s, throttled_s, usage_max=max_s, usage_std=std_s
-                    ),
-                )
+                (order, self._siso.step(slots, usage[order], cap_s, throttled_s, usage_std=std_s))
             )
         for g, positions in grouped.items():
             group = self._groups[g]

@@ -34,9 +34,16 @@ def siso_gain(
     # L = G_sigma(||y - x-||_{V^-1}) / G_sigma(0) = exp(-((y - x-)^2 / V) / (2 sigma^2)),
     # eq. (mcc_innov_covar_posterior_siso)
     big_l = np.exp(-(e * e / v) / (2.0 * sigma**2))
+    return _kernel_update(big_l, p_prior, v)
+
+
+def _kernel_update(
+    big_l: np.ndarray | float, p_prior: np.ndarray, v: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """(K(k), P(k|k)) from the kernel value L, both forms."""
     # K = L P- / (V + L P-), eq. (gain_siso) rewritten without 1/P-
     k = big_l * p_prior / (v + big_l * p_prior)
-    # P = (1 - K)^2 P- + K^2 V, eq. (covar_posterior_siso)
+    # P = (1 - K)^2 P- + K^2 V, eq. (covar_posterior_siso) (Joseph form)
     return k, (1.0 - k) ** 2 * p_prior + k * k * v
 
 
@@ -54,11 +61,7 @@ def siso_gain_code(
 ) -> tuple[np.ndarray, np.ndarray]:
     """(K(k), P(k|k)) of the authors' SISO code, for a bank of SISO domains."""
     # L = exp(-||e||^2 / (2 ||e||^2)) = exp(-1/2), eq. (mcc_innov_covar_posterior_siso) as coded
-    big_l = CODE_KERNEL
-    # K = L P- / (V + L P-), eq. (gain_siso) rewritten without 1/P-
-    k = big_l * p_prior / (v + big_l * p_prior)
-    # P = (1 - K)^2 P- + K^2 V, eq. (covar_posterior_siso) (Joseph form)
-    return k, (1.0 - k) ** 2 * p_prior + k * k * v
+    return _kernel_update(CODE_KERNEL, p_prior, v)
 
 
 def mimo_gain(

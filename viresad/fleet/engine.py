@@ -103,13 +103,12 @@ def _siso(batch: Batch, filter_name: str, params_for: ParamsFor) -> ReplayRun:
     order = np.argsort(batch.time_s, kind="stable")
     cuts = np.flatnonzero(np.diff(batch.time_s[order])) + 1
     bounds = np.concatenate(([0], cuts, [n]))
-    usage, umax, ustd = batch.usage_pct, batch.usage_max, batch.usage_std
+    usage, ustd = batch.usage_pct, batch.usage_std
     for a, b in itertools.pairwise(bounds):
         idx = order[a:b]
         step = bank.step(
             slot_of[batch.codes[idx]],
             usage[idx],
-            usage_max=None if umax is None else umax[idx],
             usage_std=None if ustd is None else ustd[idx],
         )
         prediction[idx] = step.prediction
@@ -125,13 +124,12 @@ def _siso_grid(
     interval) arrays, read and written in place (strided; no sort, no scatter, no copy)."""
     d = len(batch.names)
     grid = lambda a: None if a is None else a.reshape(d, k)  # noqa: E731
-    usage, umax, ustd = grid(batch.usage_pct), grid(batch.usage_max), grid(batch.usage_std)
+    usage, ustd = grid(batch.usage_pct), grid(batch.usage_std)
     out = np.empty((3, d, k))
     for j in range(k):
         step = bank.step(
             slots,
             usage[:, j],
-            usage_max=None if umax is None else umax[:, j],
             usage_std=None if ustd is None else ustd[:, j],
         )
         out[0, :, j], out[1, :, j], out[2, :, j] = (

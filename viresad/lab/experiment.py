@@ -79,7 +79,6 @@ class OracleEstimator:
         usage: np.ndarray,
         cap: np.ndarray | None = None,
         throttled: np.ndarray | None = None,
-        usage_max: np.ndarray | None = None,
         usage_std: np.ndarray | None = None,
     ) -> BankStep:
         ahead = dict(
