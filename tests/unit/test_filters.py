@@ -200,3 +200,21 @@ def test_the_configuration_layer_imports_no_filter_numerics():
         [sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=60
     )
     assert out.stdout.strip() == "[]"
+
+
+def test_add_many_leaves_each_slot_as_add_does():
+    from viresad.filters.bank import SisoBank
+
+    params = FilterParams(filter="adaptive", guard="probe")
+    one, many = SisoBank(capacity=2), SisoBank(capacity=2)
+    for bank in (one, many):  # a freed slot is reused first, then the bank grows
+        bank.remove(bank.add(FilterParams()))
+    slots_one = np.array([one.add(params) for _ in range(5)])
+    slots_many = many.add_many(params, 5)
+    assert sorted(slots_one.tolist()) == sorted(slots_many.tolist())
+    y = np.array([10.0, 30.0, 50.0, 70.0, 90.0])
+    for _ in range(3):
+        a = one.step(slots_one, y, cap=np.full(5, 40.0))
+        b = many.step(slots_many, y, cap=np.full(5, 40.0))
+        np.testing.assert_array_equal(a.allocation, b.allocation)
+        np.testing.assert_array_equal(a.prediction, b.prediction)

@@ -166,16 +166,15 @@ def test_the_usage_std_column_reaches_the_bank(tmp_path, monkeypatch):
     assert back.domain == trace.domain and back.usage_max.tolist()[0] == 9.0
 
 
-def test_copied_slots_replay_as_added_slots(tmp_path, monkeypatch):
-    """engine._copies (one add, then copies of its row) gives what add() per domain gives."""
-    import viresad.fleet.engine as engine
-
+def test_domains_sharing_parameters_replay_as_domains_added_one_by_one(tmp_path):
+    """One FilterParams object for every domain: one SisoBank.add_many for them all; a new
+    object per domain (this module's `params`): one add per domain. Same bytes."""
+    shared = FilterParams()
     src = _fleet_like(tmp_path, n_domains=12)
-    copied = replay_local(src, ALL, params, out=tmp_path / "a.csv")
-    monkeypatch.setattr(engine, "COPY_SLOTS", False)
-    added = replay_local(src, ALL, params, out=tmp_path / "b.csv")
+    many = replay_local(src, ALL, lambda _: shared, out=tmp_path / "a.csv")
+    one_by_one = replay_local(src, ALL, params, out=tmp_path / "b.csv")
     assert (tmp_path / "a.csv").read_bytes() == (tmp_path / "b.csv").read_bytes()
-    assert copied.summaries == added.summaries
+    assert many.summaries == one_by_one.summaries
 
 
 def test_generator_is_seeded_and_planetlab_like(tmp_path):

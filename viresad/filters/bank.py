@@ -194,12 +194,18 @@ class SisoBank:
 
     def add(self, params: FilterParams) -> int:
         """Register a domain; returns its slot, initialised as before the first interval."""
-        if self._free:
-            slot = self._free.pop()
-        else:
-            slot = self._size
-            self._size += 1
-        need_cap = max(self.capacity, 2 * self.capacity if slot >= self.capacity else 0)
+        return int(self.add_many(params, 1)[0])
+
+    def add_many(self, params: FilterParams, n: int) -> np.ndarray:
+        """Register n domains with the same parameters at once (a fleet's replay: one
+        Python call instead of n); returns their slots, each as add() would leave it."""
+        reused = [self._free.pop() for _ in range(min(n, len(self._free)))]
+        start = self._size
+        self._size += n - len(reused)
+        slot = np.array([*reused, *range(start, self._size)], dtype=np.int64)
+        need_cap = self.capacity
+        while n and int(slot.max()) >= need_cap:
+            need_cap = max(1, 2 * need_cap)
         is_adaptive = params.filter == ADAPTIVE
         z_len = max(params.window, params.v_window if is_adaptive else 0)
         need_t = max(self._tmax, z_len)

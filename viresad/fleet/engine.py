@@ -40,43 +40,19 @@ def replay_batch(
 
 def _slots(bank: SisoBank, names: Sequence[str], params_for: ParamsFor, filter_name: str):
     """A slot per domain. Domains sharing one FilterParams object (the usual case: no
-    per-domain config) get copies of one freshly added slot: SisoBank.add is Python per
-    domain (~20 us: 20 s at 1,000,000 domains). The copy is checked against add() by
-    tests/unit/test_fleet.py (same results)."""
+    per-domain config) are added in one SisoBank.add_many call (add() is Python per
+    domain, ~20 us: 20 s at 1,000,000 domains)."""
     made: dict[int, tuple[FilterParams, FilterParams, list[int]]] = {}
     for i, name in enumerate(names):
         p = params_for(name)
         entry = made.get(id(p))
-        if entry is None or entry[0] is not p:
+        if entry is None:
             entry = made[id(p)] = (p, replace(p, filter=filter_name), [])
         entry[2].append(i)
     slots = np.empty(len(names), dtype=np.int64)
     for _, q, members in made.values():
-        first = bank.add(q)
-        slots[members[0]] = first
-        if len(members) > 1:
-            slots[members[1:]] = _copies(bank, first, len(members) - 1, q)
+        slots[members] = bank.add_many(q, len(members))
     return slots
-
-
-def _copies(bank: SisoBank, slot: int, n: int, params: FilterParams) -> np.ndarray:
-    """n more slots in the state `slot` has just after add(params): its row of every
-    per-slot array, copied (the bank was made with capacity for every domain)."""
-    start = bank._size
-    end = start + n
-    if not COPY_SLOTS or bank._free or end > bank.capacity:
-        return np.array([bank.add(params) for _ in range(n)], dtype=np.int64)
-    # every per-slot array: the bank's, its parameter arrays, its helpers' (guard.py's)
-    owners = [bank, *(v for v in vars(bank).values() if hasattr(v, "__dict__"))]
-    arrays = [v for o in owners for v in vars(o).values() if isinstance(v, np.ndarray)]
-    for arr in [*arrays, *bank.par.values()]:
-        if arr.shape[:1] == (bank.capacity,):
-            arr[start:end] = arr[slot]
-    bank._size = end
-    return np.arange(start, end, dtype=np.int64)
-
-
-COPY_SLOTS = True  # False: add() every slot (the reference the tests compare with)
 
 
 def _grid(batch: Batch) -> int:
