@@ -47,10 +47,6 @@ class Workload:
     think_s: float  # mean think time of one client, per request
     think_model: str = "exponential"  # one of THINK_MODELS (module docstring)
     think_max_s: float = 70.0  # truncation of the exponential think time (TPC-W)
-    # Log-std of a multiplicative lognormal burstiness; 0 = none. No workload of the paper
-    # has any (WL2 was once defined by it); kept for the testbed's rate factor until that
-    # code no longer reads it.
-    burstiness_sigma: float = 0.0
 
     def __post_init__(self) -> None:
         if self.think_model not in THINK_MODELS:
@@ -85,11 +81,6 @@ class Workload:
     def request_rate_factor(self) -> float:
         """Requests a client issues per TPC-W client's (an open-loop demand scales with it)."""
         return TPCW_THINK_S / self.think_s
-
-    def burst_factor(self, z: np.ndarray) -> np.ndarray:
-        """Mean-one lognormal factors of standard normals z (all ones without burstiness)."""
-        s = self.burstiness_sigma
-        return np.exp(s * np.asarray(z, dtype=float) - 0.5 * s**2)
 
 
 WL1 = Workload(

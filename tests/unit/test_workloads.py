@@ -23,7 +23,6 @@ def test_wl2_is_wl1_schedule_with_the_transition_tables_think_times():
     assert WL2.clients(np.arange(250.0)).tolist() == WL1.clients(np.arange(250.0)).tolist()
     assert (WL1.think_model, WL2.think_model) == ("exponential", "transition")
     assert WL1.think_max_s == 70.0
-    assert WL1.burstiness_sigma == 0.0 and WL2.burstiness_sigma == 0.0
     # WL2's think_s is the table's mean wait per request, within the walk's sampling error
     assert WL2.think_s == pytest.approx(transition_mean_think_s(), abs=0.02)
     assert WL2.think_s <= WL1.think_s  # the issue: WL2's mean think time is at most WL1's

@@ -27,8 +27,7 @@ created or rebooted domain joins the running schedule):
   [150, 225)); demand = clients * `pct_per_client` * the workload's `request_rate_factor`
   (7 s / its mean think time: a WL2 client, 3.95 s, issues 1.77x the requests of a WL1
   one; `pct_per_client` is a WL1 client's). The aggregate of hundreds of clients is smooth:
-  the schedule plus the additive noise below (a workload with `burstiness_sigma` > 0 would
-  multiply it by a mean-one lognormal factor per sample; no workload of the paper has one).
+  the schedule plus the additive noise below.
   The closed-loop host of `viresad experiment` is viresad.lab.plant, not this model.
 
 Then Gaussian noise of std `noise_pct` is added per sample, and demand is clipped to
@@ -339,20 +338,15 @@ def queue_response_time_s(
     return service_s / (1.0 - rho) + np.asarray(backlog_pct, dtype=float) / limit_pct
 
 
-def _bursty(model: str) -> bool:
-    """A workload demand model with burstiness (draws the second row of normals)."""
-    return model in WORKLOADS and WORKLOADS[model].burstiness_sigma > 0
-
-
 def _name_key(name: str) -> int:
     digest = hashlib.blake2b(name.encode("utf-8", "surrogateescape"), digest_size=8).digest()
     return int.from_bytes(digest, "little")
 
 
 def _noise_block(seed_words: tuple[int, int], key: int, block: int) -> np.ndarray:
-    """Standard normals (2, NOISE_BLOCK) of one domain: [0] additive, [1] WL2 burstiness."""
+    """Standard normals (NOISE_BLOCK,) of one domain's additive noise."""
     rng = np.random.default_rng([*seed_words, key, block])
-    return rng.standard_normal((2, NOISE_BLOCK))
+    return rng.standard_normal(NOISE_BLOCK)
 
 
 def _trace_rows(trace: Trace, domain: str) -> tuple[np.ndarray, np.ndarray]:
@@ -386,8 +380,8 @@ class _DemandTable:
         self._keys = [_name_key(s.name) for s in specs]
         self._cache = noise_cache
         self._zblock = -1
-        self._z = np.zeros((n, 2, NOISE_BLOCK))
-        self._noisy = [s.noise_pct > 0 or _bursty(s.demand.model) for s in specs]
+        self._z = np.zeros((n, NOISE_BLOCK))
+        self._noisy = [s.noise_pct > 0 for s in specs]
         self.noise_pct = np.array([s.noise_pct for s in specs], dtype=float)
         self.max_pct = np.array([100.0 * s.vcpus for s in specs], dtype=float)
         self.mean_pct = np.zeros(n)
@@ -413,10 +407,11 @@ class _DemandTable:
                 p.update(pct=col("pct"), amp=col("amplitude_pct"), period=col("period_s"))
                 mean = p["pct"]
             elif model in WORKLOADS:
-                p.update(base=col("clients"), step=col("step_clients"), ppc=col("pct_per_client"))
                 wl = WORKLOADS[model]
+                # demand per client: a WL1 client's, times the workload's request rate
+                ppc = col("pct_per_client") * wl.request_rate_factor
+                p.update(base=col("clients"), step=col("step_clients"), ppc=ppc)
                 mean = (p["base"] + wl.step_fraction * p["step"]) * p["ppc"]
-                mean = mean * wl.request_rate_factor
             else:  # trace
                 p, mean = self._trace_params(dem, load_trace)
             self.mean_pct[idx] = mean
@@ -464,16 +459,16 @@ class _DemandTable:
         return self._z
 
     def normals(self, k0: int, k1: int) -> np.ndarray:
-        """(2, k1 - k0, n) standard normals of samples [k0, k1)."""
+        """(k1 - k0, n) standard normals of samples [k0, k1)."""
         parts = []
         k = k0
         while k < k1:
             b = k // NOISE_BLOCK
             end = min(k1, (b + 1) * NOISE_BLOCK)
-            parts.append(self._block(b)[:, :, k - b * NOISE_BLOCK : end - b * NOISE_BLOCK])
+            parts.append(self._block(b)[:, k - b * NOISE_BLOCK : end - b * NOISE_BLOCK])
             k = end
-        z = parts[0] if len(parts) == 1 else np.concatenate(parts, axis=2)
-        return z.transpose(1, 2, 0)
+        z = parts[0] if len(parts) == 1 else np.concatenate(parts, axis=1)
+        return z.T
 
     def demand(self, k0: int, k1: int) -> np.ndarray:
         """(k1 - k0, n) demand, % of one pCPU, of samples [k0, k1) (k0 >= 0)."""
@@ -493,15 +488,12 @@ class _DemandTable:
                 out[:, idx] = p["pct"] + p["amp"] * np.sin(2.0 * math.pi * tt / p["period"])
             elif model in WORKLOADS:
                 wl = WORKLOADS[model]
-                level = wl.clients(tt, p["base"], p["step"]) * p["ppc"] * wl.request_rate_factor
-                if wl.burstiness_sigma:
-                    level = level * wl.burst_factor(z[1][:, idx])
-                out[:, idx] = level
+                out[:, idx] = wl.clients(tt, p["base"], p["step"]) * p["ppc"]
             else:
                 q = p["offset"] + np.mod(tt, p["duration"])
                 row = np.searchsorted(p["keys"], q, side="right") - 1
                 out[:, idx] = p["usage"][row]
-        out += self.noise_pct * z[0]
+        out += self.noise_pct * z
         np.clip(out, 0.0, self.max_pct, out=out)
         return out
 
