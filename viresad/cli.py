@@ -8,16 +8,19 @@ import sys
 from collections.abc import Mapping, Sequence
 from dataclasses import fields, replace
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from viresad import __version__
 from viresad.backends.base import Backend, BackendError, DomainRef
-from viresad.caps import ExitResult
 from viresad.config import Config, ConfigError, load
 from viresad.declare import declaration, default, scalar
 from viresad.params import FILTERS, FilterParams, GroupSpec, group_params
 from viresad.replay import ORACLE, format_table, replay, summarize, write_runs_csv
 from viresad.trace import TraceError, read_trace
 from viresad.workloads import WORKLOADS
+
+if TYPE_CHECKING:  # caps pulls in metrics and prometheus_client: not at replay's start
+    from viresad.caps import ExitResult
 
 EXIT_FAILED = 1  # restore/uncap: a domain's cap could not be written
 EXIT_USAGE = 2
@@ -271,8 +274,6 @@ def _run_replay(args: argparse.Namespace) -> int:
 
     if wanted(args):  # Arrow, when installed, or what only it reads (Parquet, Dask)
         return run_replay(args, filters, plan)
-    if len(args.trace) > 1:
-        raise UsageError("several traces in one call need the fleet extra (pyarrow)")
     args.trace = args.trace[0]
     trace = read_trace(args.trace)
     grouped = {d for g in plan.groups for d in g.domains}
@@ -370,7 +371,7 @@ def _apply_in_chunks(
 ) -> ExitResult:
     """apply_targets a chunk at a time, polling between chunks (which refreshes the
     backend's name <-> domid mapping), without a deadline: each call has its timeout."""
-    from viresad.caps import apply_targets
+    from viresad.caps import ExitResult, apply_targets
 
     items = list(targets.items())
     done: list[DomainRef] = []

@@ -176,10 +176,7 @@ def combine(filter_name: str, parts: Sequence[Sums]) -> tuple[Summary, float]:
     """The summary of all parts (in a fixed order: the same on every engine) and the CPU
     deficit (sum of max(0, usage - allocation) / sum of usage)."""
     n = sum(p.rows for p in parts)
-    if len(parts) == 1:  # one batch: the very figures of viresad.replay.summarize
-        u, a = parts[0].usage, parts[0].allocation
-    else:
-        u, a = math.fsum(p.usage for p in parts), math.fsum(p.allocation for p in parts)
+    u, a = math.fsum(p.usage for p in parts), math.fsum(p.allocation for p in parts)
     short = sum(p.short for p in parts)
     deficit = math.fsum(p.deficit for p in parts)
     summary = Summary(

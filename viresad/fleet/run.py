@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from viresad.fleet.engine import ParamsFor, Sums, combine, replay_batch
-from viresad.fleet.io import Batch, is_dir, is_parquet, is_url, iter_batches, parts_of
+from viresad.fleet.io import Batch, is_dir, is_url, iter_batches, parts_of
 from viresad.fleet.write import RunWriter
 from viresad.params import GroupSpec
 from viresad.replay import Summary
@@ -135,8 +135,6 @@ def check_input(path: str | Path) -> None:
     p = Path(path)
     if not p.exists():
         raise TraceError(f"{p}: cannot open: No such file or directory")
-    if p.is_dir() and not is_parquet(p):
-        raise TraceError(f"{p}: is a directory, not a regular file")
 
 
 def frontier_part(

@@ -471,6 +471,7 @@ def run_testbed(
                 seed=seed,
                 timeout_s=REQUEST_TIMEOUT_S,
                 think_mean_s=wl.think_s,
+                think_max_s=wl.think_max_s,
                 think_model=wl.think_model,
             )
             t0 = time.monotonic()
