@@ -48,7 +48,9 @@ def test_rows_follow_the_paper_definitions():
     assert s.completed_requests == pytest.approx(sum(done))
     # the client steps of WL2: 700 clients, 1,200 in samples 10-25 and 30-45
     assert rows[5]["clients"] == 700 and rows[15]["clients"] == 1200
-    assert {r["saturated"] for r in rows} <= {0.0, 1.0}
+    # WL2 asks more than the web tier serves in its steps: some of them are at the cap
+    saturated = [r["saturated"] for r in rows]
+    assert set(saturated) <= {0.0, 1.0} and any(saturated[10:25]) and any(saturated[30:45])
 
 
 def row(mrt_s, done, web=50.0):

@@ -11,7 +11,6 @@ from support.scripted import interval
 from viresad.backends.fake import DemandConfig, FakeBackend, FakeConfig, FakeDomainConfig
 from viresad.clock import ManualClock
 from viresad.config import Config
-from viresad.filters import guard as gd
 from viresad.filters.bank import DomainBank, SisoBank
 from viresad.loop import ControlLoop
 from viresad.metrics import Metrics
@@ -213,7 +212,7 @@ def test_mimo_group_members_are_guarded_each():
     assert r.pinned_ratio[0] == pytest.approx(0.7)
 
 
-def test_guard_costs_little_at_10000_domains_shape():
+def test_one_vectorised_step_probes_10000_domains():
     """Vectorised: one step over 10,000 domains with every one probing gives one row each."""
     bank = SisoBank()
     n = 10_000
@@ -221,7 +220,7 @@ def test_guard_costs_little_at_10000_domains_shape():
     y = np.full(n, 35.0)
     r = bank.step(slots, y, np.full(n, 50.0), usage_std=np.zeros(n))
     assert r.probing.shape == (n,) and r.probing.all()
-    assert gd.BACKOFF_MIN < gd.BACKOFF_MAX
+    assert (r.allocation >= FilterParams().guard_growth * 50.0 - 1e-9).all()
 
 
 def test_fake_pinned_ratio_serves_and_reads_that_share_of_the_cap():

@@ -9,7 +9,7 @@ import pytest
 from viresad.clock import ManualClock
 from viresad.lab.experiment import knee_clients, run_controller
 from viresad.lab.plant import PlantBackend, PlantConfig
-from viresad.lab.reproduction import paper_params
+from viresad.lab.reproduction import paper_params, usage_noise
 
 
 def plant(seconds: int, caps=(), **config) -> PlantBackend:
@@ -50,10 +50,7 @@ def test_knee_of_fig3():
 def test_usage_noise_within_the_authors_traces():
     # 5-s usage differences of an uncapped tier at 1,000 clients: 4-7 points as in
     # ../shared/data/viresa-rubis (robust std 4.0-6.9)
-    rec = plant(1000, static_clients=1000, seed=2).record[50:]
-    web = np.array([s.usage_pct[0] for s in rec])
-    five = web[: len(web) // 5 * 5].reshape(-1, 5).mean(axis=1)
-    assert 4.0 <= np.diff(five).std() <= 7.0
+    assert 4.0 <= usage_noise(seed=2, clients=1000) <= 7.0
 
 
 def test_the_oracle_looks_ahead_with_the_same_draws():

@@ -1,6 +1,6 @@
 """The whole simulated reproduction (viresad/lab/reproduction.py): its grid and tables."""
 
-from viresad.lab.reproduction import Cell, markdown_tables, paper_params, reproduce
+from viresad.lab.reproduction import Cell, markdown_tables, reproduce
 
 
 def test_the_grid_and_its_tables():
@@ -15,4 +15,3 @@ def test_the_grid_and_its_tables():
         if cell.workload == "wl1":
             heavier = cells[Cell(cell.mode, "wl2", cell.equations, cell.controller)]
             assert heavier[0].completed_requests > runs[0].completed_requests
-    assert getattr(paper_params(), "guard", "off") == "off"

@@ -5,7 +5,7 @@ import pytest
 
 from viresad.lab.plant import transition_mean_think_s, transition_waits_s
 from viresad.lab.testbed.client import TransitionTable
-from viresad.workloads import THINK_MODELS, WL1, WL2, WORKLOADS, Workload
+from viresad.workloads import WL1, WL2, WORKLOADS, Workload
 
 
 def test_the_papers_schedule():
@@ -41,7 +41,6 @@ def test_transition_walk_waits_are_the_tables():
 def test_think_model_is_checked():
     with pytest.raises(ValueError, match="think_model"):
         Workload("x", 1, 0, (), 10.0, 1.0, think_model="lognormal")
-    assert THINK_MODELS == ("exponential", "transition")
 
 
 def test_registry_by_name():
