@@ -49,7 +49,7 @@ def test_knee_of_fig3():
 
 def test_usage_noise_within_the_authors_traces():
     # 5-s usage differences of an uncapped tier at 1,000 clients: 4-7 points as in
-    # ../shared/data/viresa-rubis (robust std 4.0-6.9)
+    # ../shared/data/viresa-rubis (their std: 4.1-8.7)
     assert 4.0 <= usage_noise(seed=2, clients=1000) <= 7.0
 
 
