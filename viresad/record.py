@@ -13,7 +13,8 @@ SIGTERM or SIGINT stops the recorder between intervals (the interval in progress
 dropped) and closes the file, so a .gz ends with its trailer. An existing file is appended
 to (a .gz gets a new gzip member, which gzip readers read on), its header not repeated; a
 file whose header is not this one is refused. A backend error is logged and retried at the
-next sample, as in the daemon.
+next sample, as in the daemon; like the daemon's, each kind of error is logged at most once
+a minute.
 """
 
 from __future__ import annotations
@@ -34,6 +35,7 @@ from viresad.backends.base import Backend, BackendError, DomainRef
 from viresad.clock import Clock, sample_deadlines
 from viresad.config import Config
 from viresad.domains import DomainTracker
+from viresad.metrics import ErrorLog, Metrics
 
 log = logging.getLogger(__name__)
 
@@ -106,6 +108,7 @@ class Recorder:
         self.clock = clock
         self.out = out
         self._domains = DomainTracker(config.exclude)
+        self._errors = ErrorLog(Metrics(process=False))  # each kind logged once a minute
         self._started = False
         # the time column: Unix time at the start plus the clock's time since (a monotonic
         # or virtual clock), so a trace appended to by a later run stays in time order
@@ -116,7 +119,7 @@ class Recorder:
 
     def _error(self, err: BackendError) -> None:
         self.backend_errors += 1
-        log.warning("backend error (retried): %s", err)
+        self._errors.backend_error(err)
 
     def tick(self) -> None:
         if not self._started:
@@ -136,8 +139,10 @@ class Recorder:
                 self._error(err)
         observed = self._domains.observe(poll)
         for bad in observed.rejected:
-            log.warning(
-                "%s: usage sample %r %% dropped (%s)", bad.ref.name, bad.usage_pct, bad.reason
+            self._errors.rate_limited(
+                "sample",
+                "rejected",
+                f"{bad.ref.name}: usage sample {bad.usage_pct!r} % dropped ({bad.reason})",
             )
 
     def _caps(self) -> dict[DomainRef, int]:

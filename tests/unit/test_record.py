@@ -180,3 +180,30 @@ def test_a_recorded_trace_replays(tmp_path: Path, capsys):
     assert main(["replay", str(out)]) == 0
     table = capsys.readouterr().out
     assert "mcckf" in table and " 24 " in table  # 12 intervals x 2 domains
+
+
+def test_a_domain_that_keeps_sending_bad_samples_is_logged_once_a_minute(tmp_path, caplog):
+    from viresad.backends.base import DomainInfo, DomainRef, Frame, Poll
+    from viresad.record import Recorder
+
+    ref = DomainRef("bad", 1)
+
+    class Absurd:  # every sample a CPU % no 1-vCPU guest can have
+        t = 0.0
+
+        def start(self):
+            pass
+
+        def poll(self):
+            self.t += 1.0
+            return Poll((DomainInfo(ref, 1),), (Frame(self.t, ((ref, 1e9),)),))
+
+        def drain_errors(self):
+            return []
+
+    rec = Recorder(Config(), Absurd(), ManualClock(), (tmp_path / "t.csv").open("w"))
+    with caplog.at_level("WARNING"):
+        for _ in range(30):
+            rec.tick()
+    dropped = [r for r in caplog.records if "dropped" in r.getMessage()]
+    assert len(dropped) == 1, [r.getMessage() for r in dropped]

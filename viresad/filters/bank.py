@@ -116,28 +116,30 @@ def _siso_gain(form: int) -> GainFunction:
 class SisoBank:
     """Independent SISO filters, one array element per slot; slots are reused after removal."""
 
-    # FilterParams' numeric fields, one array each (x0 holds the initial estimate)
-    _PARAM_FIELDS = (
-        "p0",
-        "w0",
-        "v",
-        "theta",
-        "sigma",
-        "c",
-        "a_min",
-        "a_max",
-        "x0",
-        "target_exceedance",
-        "c_min",
-        "c_max",
-        "saturation_margin",
-        "throttle_threshold",
-        "saturation_growth",
-        "max_drop",
-        "guard_margin",
-        "guard_min_ratio",
-        "guard_growth",
-        "guard_flat",
+    # FilterParams' numeric fields, one array each (x0 holds the initial estimate): the
+    # bank's, then those the guard reads (guard.PARAM_FIELDS), each once
+    _PARAM_FIELDS = tuple(
+        dict.fromkeys(
+            (
+                "p0",
+                "w0",
+                "v",
+                "theta",
+                "sigma",
+                "c",
+                "a_min",
+                "a_max",
+                "x0",
+                "target_exceedance",
+                "c_min",
+                "c_max",
+                "saturation_margin",
+                "throttle_threshold",
+                "saturation_growth",
+                "max_drop",
+                *gd.PARAM_FIELDS,
+            )
+        )
     )
 
     def __init__(self, capacity: int = 16) -> None:

@@ -50,7 +50,7 @@ BACKOFF_MAX = 64  # 5.3 minutes at 5 s
 LEARN_WEIGHT = 0.5  # weight of a new pinned reading in r's running mean
 HOST_EVERY = 12  # intervals between recomputations of the host's r (1 min at 5 s)
 
-# The FilterParams fields the guard reads, one array each (bank.py's _PARAM_FIELDS has them).
+# The FilterParams fields the guard reads, one array each (bank.py's _PARAM_FIELDS takes them).
 PARAM_FIELDS = (
     "guard_margin",
     "guard_min_ratio",
