@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import math
 import os
-import stat
 from collections.abc import Mapping
 from dataclasses import dataclass, field, fields, is_dataclass, replace
 from pathlib import Path
@@ -27,6 +26,7 @@ import yaml
 
 from viresad import backends
 from viresad.declare import check, declaration, setting, shown
+from viresad.files import NotRegularFile, open_regular
 from viresad.params import MAX_ALLOCATION_PCT, FilterParams, GroupSpec, group_params
 
 ON_EXIT = ("leave", "restore", "uncap")
@@ -633,22 +633,18 @@ def _valid_listen(listen: str) -> bool:
 def _read(path: str | Path, source: str) -> str:
     """The text of a config file: a regular file of at most MAX_CONFIG_BYTES, UTF-8.
 
-    A FIFO or a device is refused from its stat, before any open (opening a FIFO for
-    reading blocks until a writer comes); the open is non-blocking and the file checked
-    again, so one swapped in between is refused too. Only MAX_CONFIG_BYTES + 1 are read."""
+    A FIFO or a device is refused before it is read (files.open_regular). Only
+    MAX_CONFIG_BYTES + 1 bytes are read."""
     try:
-        st = os.stat(path)
+        fd = open_regular(path)
     except FileNotFoundError:
         raise ConfigError([f"{source}: no such file"]) from None
+    except NotRegularFile as exc:
+        raise ConfigError([f"{source}: {exc}"]) from None
     except (OSError, ValueError) as exc:
         raise ConfigError([f"{source}: cannot read: {exc}"]) from None
-    _check_stat(st, source)
     try:
-        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | os.O_NOCTTY | os.O_CLOEXEC)
-    except OSError as exc:
-        raise ConfigError([f"{source}: cannot read: {exc}"]) from None
-    try:
-        _check_stat(os.fstat(fd), source)
+        _check_size(os.fstat(fd), source)
         chunks, size = [], 0
         while size <= MAX_CONFIG_BYTES:
             chunk = os.read(fd, MAX_CONFIG_BYTES + 1 - size)
@@ -673,16 +669,7 @@ def _read(path: str | Path, source: str) -> str:
         ) from None
 
 
-def _check_stat(st: os.stat_result, source: str) -> None:
-    if not stat.S_ISREG(st.st_mode):
-        kind = {
-            stat.S_IFIFO: "a FIFO",
-            stat.S_IFCHR: "a character device",
-            stat.S_IFBLK: "a block device",
-            stat.S_IFSOCK: "a socket",
-            stat.S_IFDIR: "a directory",
-        }.get(stat.S_IFMT(st.st_mode), "not a file")
-        raise ConfigError([f"{source}: is {kind}, not a regular file"])
+def _check_size(st: os.stat_result, source: str) -> None:
     if st.st_size > MAX_CONFIG_BYTES:
         raise ConfigError(
             [f"{source}: {st.st_size} bytes, larger than {MAX_CONFIG_BYTES}: not a config file"]

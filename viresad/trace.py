@@ -20,12 +20,13 @@ import io
 import math
 import os
 import re
-import stat
 import zlib
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
+from viresad.files import NotRegularFile, open_regular
 
 
 class TraceError(ValueError):
@@ -54,28 +55,13 @@ MAX_USAGE_PCT = 100.0 * 4096 * 1.1  # 4096 vCPUs (Xen's most), with the samples'
 _DECIMAL = re.compile(r"[+-]?(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][+-]?[0-9]+)?")
 
 
-_KINDS = {
-    stat.S_IFIFO: "a FIFO",
-    stat.S_IFCHR: "a character device",
-    stat.S_IFBLK: "a block device",
-    stat.S_IFSOCK: "a socket",
-    stat.S_IFDIR: "a directory",
-}
-
-
-def _check_regular(st: os.stat_result, where: str) -> None:
-    if not stat.S_ISREG(st.st_mode):
-        kind = _KINDS.get(stat.S_IFMT(st.st_mode), "not a file")
-        raise TraceError(f"{where}: is {kind}, not a regular file")
-
-
 def _open(path: Path, where: str) -> io.TextIOBase:
-    """A regular file only, as the config loader: a FIFO is refused from its stat (opening
-    one blocks until a writer comes) and the non-blocking open is checked again."""
-    _check_regular(os.stat(path), where)
-    fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | os.O_NOCTTY | os.O_CLOEXEC)
+    """A regular file only, as the config loader (files.open_regular)."""
     try:
-        _check_regular(os.fstat(fd), where)
+        fd = open_regular(path)
+    except NotRegularFile as exc:
+        raise TraceError(f"{where}: {exc}") from None
+    try:
         raw = os.fdopen(fd, "rb")
     except BaseException:
         os.close(fd)

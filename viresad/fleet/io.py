@@ -14,7 +14,6 @@ import csv
 import gzip
 import io
 import os
-import stat
 import zlib
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
@@ -28,6 +27,7 @@ import pyarrow.dataset as ds
 import pyarrow.fs as pafs
 
 from viresad import trace as plain
+from viresad.files import NotRegularFile, not_regular, open_regular
 from viresad.trace import OPTIONAL, REQUIRED, Trace, TraceError, read_trace
 
 EXACT_BYTES = 64 << 20  # a CSV this small has its problems told by the plain reader (lines)
@@ -206,25 +206,17 @@ _TYPES.update({c: pa.float64() for c in OPTIONAL})
 
 
 def _check_regular(path: Path) -> None:
-    st = os.stat(path)
-    if not stat.S_ISREG(st.st_mode):
-        kinds = {
-            stat.S_IFIFO: "a FIFO",
-            stat.S_IFCHR: "a character device",
-            stat.S_IFBLK: "a block device",
-            stat.S_IFSOCK: "a socket",
-            stat.S_IFDIR: "a directory",
-        }
-        kind = kinds.get(stat.S_IFMT(st.st_mode), "not a file")
-        raise TraceError(f"{path}: is {kind}, not a regular file")
+    problem = not_regular(os.stat(path))
+    if problem:
+        raise TraceError(f"{path}: {problem}")
 
 
 def _raw_stream(path: Path) -> io.BufferedReader:
-    # non-blocking open (a FIFO that slipped past the stat check does not hang) then fstat
-    fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | os.O_NOCTTY | os.O_CLOEXEC)
     try:
-        if not stat.S_ISREG(os.fstat(fd).st_mode):
-            raise TraceError(f"{path}: is not a regular file")
+        fd = open_regular(path)
+    except NotRegularFile as exc:
+        raise TraceError(f"{path}: {exc}") from None
+    try:
         return os.fdopen(fd, "rb")
     except BaseException:
         os.close(fd)
