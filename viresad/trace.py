@@ -55,6 +55,15 @@ MAX_USAGE_PCT = 100.0 * 4096 * 1.1  # 4096 vCPUs (Xen's most), with the samples'
 _DECIMAL = re.compile(r"[+-]?(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][+-]?[0-9]+)?")
 
 
+def trace_stem(trace: str | Path) -> str:
+    """A trace's name without its directory and its .gz/.csv/.parquet suffixes: the name
+    of what is written for it when several traces are replayed at once."""
+    name = Path(str(trace).rstrip("/")).name
+    for suffix in (".gz", ".csv", ".parquet"):
+        name = name.removesuffix(suffix)
+    return name
+
+
 def _open(path: Path, where: str) -> io.TextIOBase:
     """A regular file only, as the config loader (files.open_regular)."""
     try:

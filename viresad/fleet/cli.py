@@ -13,7 +13,7 @@ from pathlib import Path
 
 from viresad.config import Config
 from viresad.fleet import FLEET_HINT, have_arrow, require_arrow
-from viresad.trace import TraceError
+from viresad.trace import TraceError, trace_stem
 
 
 def add_flags(parser: argparse.ArgumentParser) -> None:
@@ -68,9 +68,7 @@ def _out_for(args: argparse.Namespace, trace: str, kind: str) -> str | None:
         return args.out
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    name = Path(trace).name
-    for suffix in (".gz", ".csv", ".parquet"):
-        name = name.removesuffix(suffix)
+    name = trace_stem(trace)
     return str(out / name) + "/" if kind == "dir" else str(out / f"{name}.csv")
 
 

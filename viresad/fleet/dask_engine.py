@@ -17,7 +17,7 @@ from pathlib import Path
 from viresad.fleet.engine import ParamsFor
 from viresad.fleet.io import is_dir, is_url, iter_batches, parts_of
 from viresad.fleet.run import FleetResult, PartResult, finish, frontier_part, run_part
-from viresad.fleet.write import RunWriter, parquet_table, write_part
+from viresad.fleet.write import RunWriter, parquet_table, part_name, write_part
 from viresad.trace import TraceError
 
 CONNECT_TIMEOUT_S = 30
@@ -66,7 +66,7 @@ def _replay_task(
     batches = iter_batches(path, batch_domains, part=_part(part))
 
     def emit(batch, runs, j):
-        write_part(parquet_table(batch, runs), Path(out_dir) / f"part-{label}-{j:05d}.parquet")
+        write_part(parquet_table(batch, runs), Path(out_dir) / part_name(f"{label}-{j:05d}"))
 
     return run_part(batches, filters, params_for, (), emit if out_dir else None)
 

@@ -28,7 +28,7 @@ from viresad.fleet.engine import ParamsFor, Sums, combine, replay_batch
 from viresad.fleet.io import Batch
 from viresad.params import ADAPTIVE, FilterParams
 from viresad.replay import ORACLE, ReplayRun
-from viresad.trace import TraceError
+from viresad.trace import TraceError, trace_stem
 
 KNOBS = {"c": "c", "target": "target_exceedance"}  # flag name -> FilterParams field
 DEFAULT_C = "c=0.5:0.95:0.05"
@@ -230,14 +230,7 @@ def write_outputs(out: Path, traces: Sequence[str], pts: Sequence[Point], docs: 
         "\n\n".join(format_summary(t, docs[t]) for t in traces) + "\n", encoding="utf-8"
     )
     for t in traces:
-        plot(out / f"{_stem(t)}.png", t, [p for p in pts if p.trace == t])
-
-
-def _stem(trace: str) -> str:
-    name = Path(trace.rstrip("/")).name
-    for suffix in (".gz", ".csv", ".parquet"):
-        name = name.removesuffix(suffix)
-    return name
+        plot(out / f"{trace_stem(t)}.png", t, [p for p in pts if p.trace == t])
 
 
 def plot(path: Path, trace: str, pts: Sequence[Point]) -> None:
@@ -269,7 +262,7 @@ def plot(path: Path, trace: str, pts: Sequence[Point]) -> None:
     ax.set_yscale("log")
     ax.set_xlabel("slack (1 - usage / allocation)")
     ax.set_ylabel("shortfall (share of intervals, log)")
-    ax.set_title(f"{_stem(trace)}: {n} intervals", fontsize=10)
+    ax.set_title(f"{trace_stem(trace)}: {n} intervals", fontsize=10)
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=8)
     fig.savefig(path, dpi=110, bbox_inches="tight")

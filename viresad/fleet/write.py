@@ -151,6 +151,11 @@ def parquet_table(batch: Batch, runs: Sequence[ReplayRun]) -> pa.Table:
 PARQUET_OPTIONS = {"use_dictionary": ["time", "domain"], "compression": "snappy"}
 
 
+def part_name(label: str) -> str:
+    """The file name of one part of a directory result (the local and the Dask engine)."""
+    return f"part-{label}.parquet"
+
+
 def write_part(table: pa.Table, path: Path) -> None:
     """One Parquet part (the local and the Dask engine write the same bytes)."""
     pq.write_table(table, path, **PARQUET_OPTIONS)
@@ -192,7 +197,7 @@ class RunWriter:
 
     def part_path(self, label: str) -> Path:
         """Where a Dask task writes its part of a directory result."""
-        return self.tmp / f"part-{label}.parquet"
+        return self.tmp / part_name(label)
 
     def write(self, batch: Batch, runs: Sequence[ReplayRun], label: str = "") -> None:
         if self.kind in ("csv", "csv.gz"):
