@@ -14,7 +14,7 @@ from viresad import __version__
 from viresad.backends.base import Backend, BackendError, DomainRef
 from viresad.config import Config, ConfigError, load
 from viresad.declare import declaration, default, scalar
-from viresad.params import FILTERS, FilterParams, GroupSpec, group_params
+from viresad.params import FILTERS, GROUP_DEFAULT_THETA, FilterParams, GroupSpec, group_params
 from viresad.replay import ORACLE, format_table, replay, summarize, write_runs_csv
 from viresad.trace import TraceError, read_trace
 from viresad.workloads import WORKLOADS
@@ -133,7 +133,11 @@ def _parser() -> argparse.ArgumentParser:
     )
     ex.add_argument("--out", metavar="DIR", help="write per-controller CSV, JSON and PNG here")
     # the paper's MIMO half and parameter studies (logic in viresad/lab/experiment.py)
-    ex.add_argument("--mimo", action="store_true", help="web+db as one MIMO group (theta 0.1)")
+    ex.add_argument(
+        "--mimo",
+        action="store_true",
+        help=f"web+db as one MIMO group (theta {GROUP_DEFAULT_THETA:g})",
+    )
     ex.add_argument(
         "--sweep",
         metavar="NAME=A:B:STEP|V1,V2",
@@ -340,7 +344,9 @@ def _run_experiment(args: argparse.Namespace) -> int:
         raise UsageError("--static-clients and --clients N >= 1 go together")
     if args.backend == "cgroup" and (args.mimo or args.sweep or args.clients):
         raise UsageError("--mimo, --sweep and --clients run on the simulated host only")
-    theta = _overrides(args).get("theta")  # --theta with --mimo: the group's (else 0.1)
+    theta = _overrides(args).get(
+        "theta"
+    )  # --theta with --mimo: the group's (else GROUP_DEFAULT_THETA)
     if args.mimo:
         for ctl in controllers:
             if experiment.uses_group(ctl, True):

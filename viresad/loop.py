@@ -14,26 +14,23 @@ import threading
 import time
 from collections.abc import Callable, Sequence
 
-import numpy as np
-
 from viresad.backends.base import Backend, BackendError, DomainInfo
 from viresad.caps import CapWriter, ExitResult
 from viresad.clock import Clock, sample_deadlines
 from viresad.config import Config, apply_reload
 from viresad.domains import DomainTracker
 from viresad.filters.bank import DomainBank, Estimator
-from viresad.metrics import DomainStatus, ErrorLog, Metrics, Snapshot, describe_interval
-from viresad.params import ADAPTIVE
+from viresad.metrics import (
+    DomainStatus,
+    ErrorLog,
+    Metrics,
+    Snapshot,
+    describe_interval,
+    domain_statuses,
+)
 from viresad.state import StateStore
 
 log = logging.getLogger(__name__)
-
-
-def _ratio(values: np.ndarray | None, i: int) -> float | None:
-    """The guard's learned pinned ratio of row i, None where not learned."""
-    if values is None or not np.isfinite(values[i]):
-        return None
-    return float(values[i])
 
 
 def _filter_bank(config: Config) -> DomainBank:
@@ -142,22 +139,14 @@ class ControlLoop:
             infos = [self._domains.info(n) for n in step.names]
             params = [self.config.effective_params(n) for n in step.names]
             caps_ok = self._caps.apply(self.config, infos, step.allocation, params)
-            for i, (info, p) in enumerate(zip(infos, params, strict=True)):
-                watched = p.filter == ADAPTIVE or p.guard == "probe"  # saturated is known
-                self._status[info.ref.name] = DomainStatus(
-                    name=info.ref.name,
-                    domid=info.ref.domid,
-                    filter=p.filter,
-                    usage_pct=float(step.usage[i]),
-                    prediction_pct=float(step.prediction[i]),
-                    cap_pct=self._caps.cap_pct(info.ref),
-                    gain=float(step.gain[i]),
-                    response_time_s=self._domains.response_time_s(info.ref.name),
-                    c=float(step.c[i]),
-                    saturated=bool(step.saturated[i]) if watched else None,
-                    probing=None if step.probing is None else bool(step.probing[i]),
-                    pinned_ratio=_ratio(step.pinned_ratio, i),
-                )
+            statuses = domain_statuses(
+                step,
+                infos,
+                params,
+                lambda info: self._caps.cap_pct(info.ref),
+                self._domains.response_time_s,
+            )
+            self._status.update((d.name, d) for d in statuses)
             stepped = len(step.names)
         self._domains.end_interval()
         status = tuple(self._status[n] for n in sorted(self._status))

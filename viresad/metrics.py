@@ -10,6 +10,7 @@ A backend with series of its own (cgroup: the CFS counters) adds its collector w
 from __future__ import annotations
 
 import logging
+import math
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -28,9 +29,14 @@ from prometheus_client.registry import Collector
 
 from viresad import __version__
 from viresad.exposition import ExpositionServer, start_server
+from viresad.params import ADAPTIVE
 
 if TYPE_CHECKING:
-    from viresad.backends.base import BackendError
+    from collections.abc import Sequence
+
+    from viresad.backends.base import BackendError, DomainInfo
+    from viresad.filters.bank import BankStep
+    from viresad.params import FilterParams
 
 try:
     from prometheus_client import disable_created_metrics
@@ -63,6 +69,37 @@ class DomainStatus:
     saturated: bool | None = None  # adaptive or guard on: usage was at the cap in force
     probing: bool | None = None  # the saturation guard is raising the cap (guard on)
     pinned_ratio: float | None = None  # guard: learned usage / cap of a pinned interval
+
+
+def domain_statuses(
+    step: BankStep,
+    infos: Sequence[DomainInfo],
+    params: Sequence[FilterParams],
+    cap_pct: Callable[[DomainInfo], int],
+    response_time_s: Callable[[str], float | None],
+) -> list[DomainStatus]:
+    """One status per domain of the step (aligned with step.names): what /metrics shows."""
+    out = []
+    for i, (info, p) in enumerate(zip(infos, params, strict=True)):
+        watched = p.filter == ADAPTIVE or p.guard == "probe"  # saturated is known
+        ratio = None if step.pinned_ratio is None else float(step.pinned_ratio[i])
+        out.append(
+            DomainStatus(
+                name=info.ref.name,
+                domid=info.ref.domid,
+                filter=p.filter,
+                usage_pct=float(step.usage[i]),
+                prediction_pct=float(step.prediction[i]),
+                cap_pct=cap_pct(info),
+                gain=float(step.gain[i]),
+                response_time_s=response_time_s(info.ref.name),
+                c=float(step.c[i]),
+                saturated=bool(step.saturated[i]) if watched else None,
+                probing=None if step.probing is None else bool(step.probing[i]),
+                pinned_ratio=ratio if ratio is not None and math.isfinite(ratio) else None,
+            )
+        )
+    return out
 
 
 @dataclass(frozen=True)
