@@ -1,9 +1,10 @@
 """A stand-in for libvirt-python: the few calls viresad's libvirt backend makes, on a model host.
 
-`FakeHost` holds domains (name, UUID, libvirt ID, vCPUs, CPU demand in % of one CPU) and
-libvirt's scheduler parameters for each; a domain's `cpu.time` grows at min(demand, cap)
-on the host's clock (time.monotonic by default, or a test's own), where the cap is what
-its global_quota (or vcpu_quota times its vCPUs) allows. `module(host)` is a module object
+`FakeHost` holds its CPU count (`cpus`, what `getInfo` reports) and domains (name, UUID,
+libvirt ID, vCPUs, CPU demand in % of one CPU) with libvirt's scheduler parameters for
+each; a domain's `cpu.time` grows at min(demand, cap) on the host's clock (time.monotonic
+by default, or a test's own), where the cap is what its global_quota (or vcpu_quota times
+its vCPUs) allows. `module(host)` is a module object
 to put in `sys.modules["libvirt"]`: `open`, `libvirtError`, the constants, the event-loop
 functions. Faults: `fail_next(code, message)` makes the next call of the named method
 raise; `hang(method)` blocks it until `release()`; `restart_daemon()` closes every
@@ -100,6 +101,7 @@ class FakeHost:
         self.unhang = threading.Event()
         self.lock = threading.RLock()
         self.has_global = True  # False: an old libvirt without global_quota
+        self.cpus = 4  # the node's active CPUs, as getInfo reports them
 
     # ---------------------------------------------------------------- the host's side
 
@@ -199,6 +201,14 @@ class FakeConnection:
                     values["vcpu.maximum"] = dom.vcpus
                 out.append((FakeDomainRef(self, dom.uuid, dom.name, dom.libvirt_id), values))
             return out
+
+    def getInfo(self) -> list[Any]:
+        """virNodeInfo as libvirt-python gives it: model, memory (MiB), active CPUs, MHz,
+        NUMA nodes, sockets per node, cores per socket, threads per core."""
+        host = self.host
+        host._enter("getInfo", self)
+        with host.lock:
+            return ["x86_64", 16384, host.cpus, 2400, 1, 1, host.cpus, 1]
 
     def lookupByUUIDString(self, uuid: str) -> FakeDomainRef:
         host = self.host

@@ -10,6 +10,7 @@ formats) is tested in its own module; what every backend owes the loop is tested
 from __future__ import annotations
 
 import math
+import os
 import sys
 import threading
 import time
@@ -42,6 +43,7 @@ class Harness:
     names: frozenset[str]  # every domain the backend must list
     target: str  # a domain the tests may cap
     advance: Callable[[], None]  # let at least one sampling period pass on the host
+    host_cpus: float  # what Poll.host_cpus must say on this host once started
     counts_throttling: bool = False  # Poll.throttling non-empty once counters exist
 
 
@@ -66,7 +68,8 @@ def xen_harness(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Harness:
     # the mock xentop's frames come every 0.25 s whatever its -d
     backend, advance = create({"backend": "xen", "xen": xen}, period_s=0.3)
     names = frozenset({"Domain-0", WEB, EVIL, EXCLUDED, LONG})  # not the nameless domain
-    return Harness(backend, names, WEB, advance)
+    cpus = sum(pool["cpus"] for pool in host.state["pools"].values())  # xl info's nr_cpus
+    return Harness(backend, names, WEB, advance, host_cpus=cpus)
 
 
 def fake_harness(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Harness:
@@ -76,7 +79,8 @@ def fake_harness(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Harness:
     }
     fake = {"speedup": 100, "seed": 3, "domains": domains}  # a virtual second: 10 ms
     backend, advance = create({"backend": "fake", "fake": fake}, period_s=1.0)
-    return Harness(backend, frozenset({"Domain-0", "web", "db"}), "web", advance)
+    # one pCPU per vCPU: Domain-0's and the two guests'
+    return Harness(backend, frozenset({"Domain-0", "web", "db"}), "web", advance, host_cpus=3)
 
 
 def cgroup_harness(version: int) -> Callable[[Path, pytest.MonkeyPatch], Harness]:
@@ -98,7 +102,10 @@ def cgroup_harness(version: int) -> Callable[[Path, pytest.MonkeyPatch], Harness
                 tree.usage(rel, k * 300_000_000, periods=10 * k, throttled=k, t_ns=k * 1_000_000)
             sleep()
 
-        return Harness(backend, frozenset(groups), "web", advance, counts_throttling=True)
+        cpus = os.cpu_count() or 1  # the tree has no cpuset: the groups may use every CPU
+        return Harness(
+            backend, frozenset(groups), "web", advance, host_cpus=cpus, counts_throttling=True
+        )
 
     return make
 
@@ -110,7 +117,7 @@ def libvirt_harness(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Harness:
     monkeypatch.setitem(sys.modules, "libvirt", fake_libvirt.module(host))
     settings = {"backend": "libvirt", "sample_period": 0.25, "interval": 1}
     backend, advance = create(settings, period_s=0.3)
-    return Harness(backend, frozenset({"web", "db"}), "web", advance)
+    return Harness(backend, frozenset({"web", "db"}), "web", advance, host_cpus=host.cpus)
 
 
 HARNESSES = {
@@ -225,6 +232,14 @@ def test_throttling_is_a_tuple_of_known_domains(started: Harness) -> None:
             assert ref in known and isinstance(counters, Throttling)
     counted = {r.name for r, _ in polls[-1].throttling}
     assert counted == (started.names if started.counts_throttling else set())
+
+
+def test_host_cpus_are_reported_as_a_positive_count(started: Harness) -> None:
+    polls = polls_until(started, lambda ps: len(ps) >= 2 and sampled(started.target)(ps))
+    for poll in polls:
+        cpus = poll.host_cpus
+        assert cpus is None or (isinstance(cpus, float) and math.isfinite(cpus) and cpus >= 1)
+    assert polls[-1].host_cpus == started.host_cpus
 
 
 def test_collectors_export_in_a_registry(started: Harness) -> None:

@@ -423,8 +423,36 @@ def test_bad_construction_arguments() -> None:
         CgroupBackend(CgroupConfig(), sample_period_s=0)
 
 
+def test_host_cpus_are_the_union_of_the_groups_cpusets(tmp_path: Path) -> None:
+    tree = Tree(tmp_path / "cg", 2)
+    for rel, cpus in (("a", "0-3\n"), ("b", "2-5,8\n"), ("c", "")):
+        tree.add(rel)
+        (tree.cpu / rel / "cpuset.cpus.effective").write_text(cpus)
+    backend, clock = make(tree, ("a", "a"), ("b", "b"))
+    backend.start()
+    clock.t += 1
+    poll = backend.poll()
+    assert [d.max_vcpus for d in poll.domains] == [4, 5]
+    assert poll.host_cpus == 7.0  # 0-5 and 8: CPUs 2 and 3 count once
+    backend, clock = make(tree, ("a", "a"), ("c", "c"))  # c: an empty cpuset, no ancestor's
+    backend.start()
+    assert backend.poll().host_cpus == float(NCPU)  # c may run anywhere
+    tree.remove("a")
+    tree.remove("c")
+    assert backend.poll().host_cpus is None  # no group left to tell
+
+
+def test_host_cpus_without_a_cpuset_are_the_machines(tree: Tree) -> None:
+    backend, clock = make(tree, *DOMS)
+    assert backend.poll().host_cpus is None  # not started
+    backend.start()
+    clock.t += 1
+    assert backend.poll().host_cpus == float(NCPU)
+
+
 def test_parse_cpu_list() -> None:
     assert parse_cpu_list("0-3,6,8-9\n") == 7
+    assert parse_cpu_list("0-3,2-4,4") == 5  # overlaps count once
     assert parse_cpu_list("") == 0
     with pytest.raises(ValueError):
         parse_cpu_list("3-1")

@@ -16,7 +16,7 @@ from support.fake_libvirt import FakeHost
 from support.paths import REPO
 
 from viresad import backends
-from viresad.backends.base import BackendError, DomainRef
+from viresad.backends.base import BackendError, DomainRef, HostCpus
 from viresad.backends.libvirt import (
     MAX_ABANDONED,
     LibvirtBackend,
@@ -347,6 +347,41 @@ def test_poll_failures_are_recorded_never_raised_and_keep_the_domains():
     [err] = b.drain_errors()
     assert (err.operation, err.kind) == ("poll", "permission")
     assert usage(env.tick(b)) == pytest.approx({"web": 50.0})  # over both seconds
+
+
+def test_host_cpus_from_get_info_reread_and_unknown_after_a_failure(monkeypatch):
+    monkeypatch.setattr(HostCpus, "EVERY_POLLS", 2)
+    monkeypatch.setattr(HostCpus, "RETRY_POLLS", 1)
+    env = Env()
+    env.host.cpus = 6
+    env.host.run("web", 50)
+    b = env.backend()
+    assert b.poll().host_cpus is None  # not started
+    b.start()
+
+    def reads() -> int:
+        return [name for name, _ in env.host.calls].count("getInfo")
+
+    assert [env.tick(b).host_cpus for _ in range(2)] == [6.0, 6.0]
+    assert reads() == 1  # at start only
+    env.host.cpus = 8
+    env.host.fail_next("getInfo", fake_libvirt.VIR_ERR_INTERNAL_ERROR, "cannot read sysfs")
+    poll = env.tick(b)
+    assert poll.host_cpus is None and usage(poll) == pytest.approx({"web": 50.0})
+    [err] = b.drain_errors()
+    assert (err.operation, err.kind) == ("host_info", "read") and "sysfs" in str(err)
+    assert [env.tick(b).host_cpus for _ in range(2)] == [None, 8.0]  # retried a poll later
+    assert reads() == 3
+
+
+def test_a_get_info_failure_at_start_is_not_fatal():
+    env = Env()
+    env.host.run("web", 50)
+    env.host.fail_next("getInfo", fake_libvirt.VIR_ERR_ACCESS_DENIED, "polkit said no")
+    b = env.backend()
+    b.start()
+    assert env.tick(b).host_cpus is None
+    assert [(e.operation, e.kind) for e in b.drain_errors()] == [("host_info", "permission")]
 
 
 def test_start_fails_with_spawn_when_libvirtd_cannot_be_reached_then_retries():

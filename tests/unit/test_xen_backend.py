@@ -8,13 +8,15 @@ from pathlib import Path
 
 import pytest
 from support.mock_xen import mockxen
-from support.paths import MOCK_XEN, TESTS
+from support.paths import DATA, MOCK_XEN, TESTS
 
-from viresad.backends.base import Backend, BackendError, DomainRef, Frame
+from viresad.backends.base import Backend, BackendError, DomainRef, Frame, HostCpus
 from viresad.backends.xen import XenBackend
+from viresad.backends.xen_tools import XenParseError, parse_xl_info_cpus
 
 HERE = TESTS
 MOCK_DIR = MOCK_XEN
+XEN_DATA = DATA / "xen"
 XL = str(MOCK_DIR / "xl")
 XENTOP = str(MOCK_DIR / "xentop")
 EVIL = "evil $(reboot); 'x' \"y\" домен"
@@ -342,3 +344,67 @@ def test_remove_cap_writes_zero_only_through_remove_cap(host: Host, make) -> Non
     ]
     with pytest.raises(ValueError):
         backend.remove_cap(DOM0)
+
+
+# --- the host's CPUs (`xl info`) -------------------------------------------------------------
+
+
+def xl_info_calls(host: Host) -> int:
+    return sum(1 for argv in host.calls() if argv[1:] == ["info"])
+
+
+def captured(name: str, command: str) -> str:
+    """The output of one `### $ command` block of a capture in tests/data/xen/."""
+    text = (XEN_DATA / name).read_text()
+    return text.split(f"### $ {command}\n", 1)[1].split("### rc=", 1)[0]
+
+
+def test_nr_cpus_parsed_from_xl_info() -> None:
+    assert parse_xl_info_cpus((XEN_DATA / "xl-info.txt").read_text()) == 2
+    grep = 'xl info | grep -E "xen_version|xen_scheduler|nr_cpus|xen_commandline"'
+    for name in ("cap-credit.txt", "cap-credit2.txt"):  # the real host's lines
+        assert parse_xl_info_cpus(captured(name, grep)) == 2
+    # xl info exits 0 when libxl_get_physinfo fails: it prints no physinfo lines at all
+    for bad in ("host                   : dom0\nxen_major              : 4\n", ""):
+        with pytest.raises(XenParseError, match="no nr_cpus"):
+            parse_xl_info_cpus(bad)
+    for value in ("0", "-2", "two", "٣"):
+        with pytest.raises(XenParseError, match="positive integer"):
+            parse_xl_info_cpus(f"nr_cpus                : {value}\n")
+
+
+def test_host_cpus_read_at_start_not_at_every_poll(host: Host, make) -> None:
+    backend = make()
+    assert xl_info_calls(host) == 1
+    collect(backend, lambda fs: len(fs) >= 2)
+    assert backend.poll().host_cpus == 10.0  # Pool-0's 8 and legacy's 2
+    assert xl_info_calls(host) == 1
+
+
+def test_host_cpus_reread_and_failures_counted_never_fatal(
+    host: Host, make, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setattr(HostCpus, "EVERY_POLLS", 0)  # read at every poll, retry at the next
+    monkeypatch.setattr(HostCpus, "RETRY_POLLS", 0)
+    host.fault("info", exit_code=1, stderr=mockxen.NO_XEN_STDERR)
+    backend = make()  # the failed read at start does not fail the start
+    assert ("host_info", "exit_status") in kinds(backend.drain_errors())
+    host.state.pop("faults")
+    host.state["free_cpus"] = 2  # CPUs in no cpupool are the host's too
+    host.write()
+    assert backend.poll().host_cpus == 12.0
+
+    def fails(kind: str, **fault: object) -> None:
+        host.fault("info", **fault)
+        assert backend.poll().host_cpus is None
+        assert ("host_info", kind) in kinds(backend.drain_errors())
+
+    fails("exit_status", exit_code=1, stderr=mockxen.NO_XEN_STDERR)
+    physinfo_failed = {"stdout": "host : h\n", "stderr": "libxl_physinfo failed.\n"}
+    fails("parse", exit_code=0, **physinfo_failed)  # xl info's exit status is always 0
+    backend.timeout_s = 0.5
+    fails("timeout", hang_s=5)
+    backend.timeout_s = 5.0
+    host.state.pop("faults")
+    host.write()
+    assert backend.poll().host_cpus == 12.0

@@ -7,6 +7,7 @@ sees the filters. Units: usage and caps are percent of ONE physical CPU
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Protocol
 
@@ -57,6 +58,9 @@ class Poll:
     # Latest throttling counters per domain, for backends that count it (cgroup); empty
     # for those that do not (Xen, fake): the loop then treats throttling as unknown.
     throttling: tuple[tuple[DomainRef, Throttling], ...] = ()
+    # Physical CPUs the guests share (xl info's nr_cpus, libvirt's node CPUs, the groups'
+    # cpusets); None where the backend does not know it, or its last read failed.
+    host_cpus: float | None = None
 
 
 @dataclass
@@ -113,3 +117,33 @@ class Backend(Protocol):
 
     def close(self) -> None:
         """Stop children and release resources; safe to call twice."""
+
+
+class HostCpus:
+    """The host's CPU count as a backend that must ask a tool for it keeps it: read at the
+    first `poll`, again every `EVERY_POLLS` polls (CPUs are seldom hot-plugged, and each
+    read is one more tool call), and `RETRY_POLLS` polls after a failed read, which leaves
+    the count unknown (None) until a read succeeds."""
+
+    EVERY_POLLS = 60
+    RETRY_POLLS = 5
+
+    def __init__(self, read: Callable[[], float]) -> None:
+        self._read = read
+        self.value: float | None = None
+        self._wait = 0  # polls left before the next read
+
+    def poll(self, record: Callable[[BackendError], None]) -> float | None:
+        """The count now, read first when due; a failed read goes to `record`."""
+        if self._wait > 0:
+            self._wait -= 1
+            return self.value
+        try:
+            self.value = float(self._read())
+        except BackendError as exc:
+            self.value = None
+            self._wait = self.RETRY_POLLS
+            record(exc)
+        else:
+            self._wait = self.EVERY_POLLS
+        return self.value

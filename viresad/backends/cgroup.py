@@ -15,7 +15,9 @@ C / 100 * `period_us` microseconds per period (at least the kernel's minimum of 
 `read_caps` gives quota / period * 100 rounded to an int (at least 1 when capped), 0 for no
 cap. The number of CPUs a group may use (`DomainInfo.max_vcpus`, the cap limit 100 * n) is
 that of the nearest cpuset found for the group's path (v2 `cpuset.cpus.effective`, v1
-`cpuset.effective_cpus` under the cpuset mount), else `os.cpu_count()`.
+`cpuset.effective_cpus` under the cpuset mount), else `os.cpu_count()`. The host's CPUs
+(`Poll.host_cpus`) are those the current groups may use: the union of their cpusets, or
+`os.cpu_count()` when one of them has none; unknown while no group is there.
 
 Sampling: `start()` reads every group's counter once; each `poll()` reads them again and
 reports usage = counter delta / elapsed clock time over the period since the previous read
@@ -219,9 +221,9 @@ def _write(path: Path | str, text: str, dir_fd: int | None = None) -> None:
         raise OSError(errno.EIO, f"short write ({written} of {len(data)} bytes)")
 
 
-def parse_cpu_list(text: str) -> int:
-    """Number of CPUs in a kernel cpu list ("0-3,6,8-9"); ValueError if malformed."""
-    count = 0
+def cpu_ranges(text: str) -> tuple[tuple[int, int], ...]:
+    """The (first, last) ranges of a kernel cpu list ("0-3,6,8-9"); ValueError if malformed."""
+    out = []
     for part in text.strip().split(","):
         if not part:
             continue
@@ -229,8 +231,23 @@ def parse_cpu_list(text: str) -> int:
         first, last = int(lo), int(hi) if sep else int(lo)
         if first < 0 or last < first:
             raise ValueError(f"bad cpu range {part!r}")
-        count += last - first + 1
-    return count
+        out.append((first, last))
+    return tuple(out)
+
+
+def count_cpus(ranges: Iterable[tuple[int, int]]) -> int:
+    """CPUs in the union of cpu ranges (a CPU in several ranges counts once)."""
+    total, end = 0, -1
+    for first, last in sorted(ranges):
+        if last > end:
+            total += last - max(first, end + 1) + 1
+            end = last
+    return total
+
+
+def parse_cpu_list(text: str) -> int:
+    """Number of CPUs in a kernel cpu list ("0-3,6,8-9"); ValueError if malformed."""
+    return count_cpus(cpu_ranges(text))
 
 
 def _parse_stat(text: str) -> dict[str, int]:
@@ -339,15 +356,27 @@ class CgroupBackend:
             now = self._clock()
             infos: list[DomainInfo] = []
             usage: list[tuple[DomainRef, float]] = []
+            host: list[tuple[int, int]] = []
+            everywhere = False  # a group without a cpuset may use every CPU
             for g in self._groups:
                 pct = self._sample(g, now)
                 if g.ref is None or g.missing:
                     continue
-                infos.append(DomainInfo(g.ref, self._cpus(g)))
+                ranges = self._cpu_ranges(g)
+                infos.append(DomainInfo(g.ref, count_cpus(ranges) if ranges else _all_cpus()))
+                everywhere |= ranges is None
+                host.extend(ranges or ())
                 if pct is not None:
                     usage.append((g.ref, pct))
             frames = (Frame(time_s=now, usage_pct=tuple(usage)),) if usage else ()
-            return Poll(domains=tuple(infos), frames=frames, throttling=self._throttling())
+            # the CPUs the controlled groups may use: the union of their cpusets
+            host_cpus = _all_cpus() if everywhere else count_cpus(host)
+            return Poll(
+                domains=tuple(infos),
+                frames=frames,
+                throttling=self._throttling(),
+                host_cpus=float(host_cpus) if infos else None,
+            )
 
     def _throttling(self) -> tuple[tuple[DomainRef, Throttling], ...]:
         """The CFS counters read by the last poll, per current domain (cumulative)."""
@@ -634,8 +663,13 @@ class CgroupBackend:
 
     def _cpus(self, g: _Group) -> int:
         """CPUs the group may use: its nearest cpuset (self or ancestor), else cpu_count."""
+        ranges = self._cpu_ranges(g)
+        return count_cpus(ranges) if ranges else _all_cpus()
+
+    def _cpu_ranges(self, g: _Group) -> tuple[tuple[int, int], ...] | None:
+        """The CPUs of the group's nearest cpuset (self or ancestor); None when none is found."""
         assert self._layout is not None
-        return _group_cpus(self._layout, g.rel)
+        return _group_cpu_ranges(self._layout, g.rel)
 
 
 class _ThrottlingCollector(Collector):
@@ -671,10 +705,15 @@ class _ThrottlingCollector(Collector):
         yield from (f for f in families if f.samples)
 
 
-def _group_cpus(layout: CgroupLayout, rel: PurePosixPath) -> int:
-    fallback = max(1, os.cpu_count() or 1)
+def _all_cpus() -> int:
+    return max(1, os.cpu_count() or 1)
+
+
+def _group_cpu_ranges(
+    layout: CgroupLayout, rel: PurePosixPath
+) -> tuple[tuple[int, int], ...] | None:
     if layout.cpuset is None:
-        return fallback
+        return None
     files: tuple[str, ...] = ("cpuset.cpus.effective",)
     if layout.version == 1:
         files = ("cpuset.effective_cpus", "cpuset.cpus")
@@ -683,12 +722,12 @@ def _group_cpus(layout: CgroupLayout, rel: PurePosixPath) -> int:
         directory = layout.cpuset.joinpath(*parts[:depth])
         for file in files:
             try:
-                count = parse_cpu_list(_read(directory / file))
+                ranges = cpu_ranges(_read(directory / file))
             except (OSError, ValueError):
                 continue
-            if count > 0:
-                return count
-    return fallback
+            if ranges:
+                return ranges
+    return None
 
 
 # ---------------------------------------------------------------------- testbed helpers

@@ -10,7 +10,9 @@ Domains. Domain-0 (domid 0) has a constant usage of `DOM0_USAGE_PCT` and no cap.
 `FakeConfig.domains` entry becomes a guest with domids 1, 2, ... in order; created (or
 rebooted) domains get the next domid, never reused. Like xentop, the first period after
 `start()` gives no sample for anyone and the first period of a new or rebooted domain
-gives none for it (it is simulated, just not reported).
+gives none for it (it is simulated, just not reported). The domains never contend for
+CPU: the simulated host has one pCPU per vCPU of Domain-0 and of the configured guests
+(`host_cpus`, in every Poll; a domain added later does not change it).
 
 Demand, percent of one pCPU, from `DemandConfig.model`, evaluated at the middle of each
 sample period, model time t = seconds since `start()` (the same for all domains, so a
@@ -605,6 +607,8 @@ class FakeBackend:
         self._served_sum = np.zeros(0)
         self._dropped_sum = np.zeros(0)
         self._infos: tuple[DomainInfo, ...] = ()
+        # Domains never contend for CPU here: the host has one pCPU per configured vCPU.
+        self.host_cpus = float(DOM0_VCPUS + sum(spec.vcpus for spec in config.domains))
         for spec in config.domains:
             self._append(spec, spec.cap_pct)
         self._rebuild()
@@ -626,12 +630,12 @@ class FakeBackend:
     def poll(self) -> Poll:
         with self._lock:
             if not self._started or self._closed:
-                return Poll(domains=self._infos)
+                return Poll(domains=self._infos, host_cpus=self.host_cpus)
             self._advance()
             frames = tuple(self._pending)
             self._pending.clear()
             self._maybe_fail("poll")  # the frames of a failed poll are lost
-            return Poll(domains=self._infos, frames=frames)
+            return Poll(domains=self._infos, frames=frames, host_cpus=self.host_cpus)
 
     def read_caps(self) -> dict[DomainRef, int]:
         with self._lock:

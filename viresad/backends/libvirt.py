@@ -57,11 +57,16 @@ default event loop runs in a daemon thread and the connection sends keepalive me
 every `keepalive_s` (3 unanswered close it), so a hung libvirtd also ends the abandoned
 calls, with an error.
 
-Errors (`BackendError`, operation: connect, poll, read_caps, set_cap, remove_cap), kinds by
-libvirt's error code: no such domain, not running -> not_found; access or authentication
-denied -> permission; unsupported operation or argument -> unsupported; operation or agent
-timeout, and our own deadline -> timeout; a connection that cannot be opened -> spawn; any
-other -> read (poll, read_caps) or write (set_cap, remove_cap). During polling they are
+Host CPUs: `getInfo()`'s CPU count (the node's active CPUs), read at start and again every
+`HostCpus.EVERY_POLLS` polls (after a failure, `HostCpus.RETRY_POLLS`); a failure is
+recorded as operation "host_info" and leaves `Poll.host_cpus` None.
+
+Errors (`BackendError`, operation: connect, poll, read_caps, set_cap, remove_cap,
+host_info), kinds by libvirt's error code: no such domain, not running -> not_found; access
+or authentication denied -> permission; unsupported operation or argument -> unsupported;
+operation or agent timeout, and our own deadline -> timeout; a connection that cannot be
+opened -> spawn; any other -> read (poll, read_caps, host_info) or write (set_cap,
+remove_cap). During polling they are
 recorded for `drain_errors()`, never raised. `read_caps` is all or nothing: a domain that
 is gone (not_found, identity) is left out and its error recorded, any other failure (a
 timeout, no connection, a refused read) is raised, and the whole read has one deadline of
@@ -93,7 +98,7 @@ from viresad.clock import Clock, RealClock
 from viresad.config import Check, Config, ConfigError, Path_, declared_problems, field_names
 from viresad.declare import setting
 
-from .base import BackendError, DomainInfo, DomainRef, Frame, Poll
+from .base import BackendError, DomainInfo, DomainRef, Frame, HostCpus, Poll
 
 __all__ = [
     "CAP_MODES",
@@ -362,6 +367,7 @@ class LibvirtBackend:
         }[config.cap_mode]
         self._started = False
         self._closed = False
+        self._host_cpus = HostCpus(self._read_host_cpus)
 
     # ------------------------------------------------------------------ public API
 
@@ -374,6 +380,7 @@ class LibvirtBackend:
                 return
             self._refresh("connect")
             self._started = True
+            self._host_cpus.poll(self._record)  # never fatal: the count is only reported
 
     def poll(self) -> Poll:
         with self._lock:
@@ -383,9 +390,10 @@ class LibvirtBackend:
                 now, usage = self._refresh("poll")
             except BackendError as exc:  # keep the instances seen last, without a sample
                 self._record(exc)
-                return Poll(domains=self._infos())
+                return Poll(domains=self._infos(), host_cpus=self._host_cpus.value)
             frames = (Frame(time_s=now, usage_pct=tuple(usage)),) if usage else ()
-            return Poll(domains=self._infos(), frames=frames)
+            host_cpus = self._host_cpus.poll(self._record)
+            return Poll(domains=self._infos(), frames=frames, host_cpus=host_cpus)
 
     def read_caps(self) -> dict[DomainRef, int]:
         """The cap of each domain the last poll saw, within one deadline of timeout_s.
@@ -578,6 +586,15 @@ class LibvirtBackend:
         if previous is None or since is None or cpu_ns < previous or now <= since:
             return None
         return 100.0 * (cpu_ns - previous) / (1e9 * (now - since))
+
+    def _read_host_cpus(self) -> int:
+        """The node's active CPUs: item 2 of virConnectGetInfo's list (virNodeInfo.cpus)."""
+        conn = self._connection("host_info")
+        info = self._call("host_info", conn.getInfo)
+        cpus = info[2] if isinstance(info, list | tuple) and len(info) > 2 else None
+        if not isinstance(cpus, int) or isinstance(cpus, bool) or cpus < 1:
+            raise BackendError("host_info", "parse", f"getInfo() gave no CPU count: {info!r}")
+        return cpus
 
     def _infos(self) -> tuple[DomainInfo, ...]:
         return tuple(DomainInfo(i.ref, i.vcpus) for i in self._instances.values())

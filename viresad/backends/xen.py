@@ -12,6 +12,10 @@ Caps: the scheduler of a domain is that of its cpupool (`xl cpupool-list`); a wr
 fails with the "wrong scheduler" texts re-detects the pools and is retried once with the
 other command. Every call uses an argument list (never a shell) and a timeout.
 
+Host CPUs: `xl info`'s `nr_cpus` (every online pCPU, in every cpupool), read at start and
+again every `HostCpus.EVERY_POLLS` polls (after a failure, `HostCpus.RETRY_POLLS`); a
+failure is recorded as operation "host_info" and leaves `Poll.host_cpus` None.
+
 Configuration: `XenConfig`, the `xen:` section, registered as backend "xen" at the end of
 this module with the rule it adds to the file (whole-second sample_period: `xentop -d`)
 and the `--check` of the tools.
@@ -36,7 +40,7 @@ from viresad.clock import Clock, RealClock
 from viresad.config import Check, Config, Path_, declared_problems, field_names
 from viresad.declare import setting
 
-from .base import BackendError, DomainInfo, DomainRef, Frame, Poll
+from .base import BackendError, DomainInfo, DomainRef, Frame, HostCpus, Poll
 from .xen_tools import (
     XenParseError,
     XentopFrame,
@@ -45,6 +49,7 @@ from .xen_tools import (
     XlDomain,
     parse_cpupool_list,
     parse_sched_listing,
+    parse_xl_info_cpus,
     parse_xl_listing,
     wrong_scheduler_error,
 )
@@ -236,6 +241,7 @@ class XenBackend:
         self._infos: tuple[DomainInfo, ...] | None = None
         self._early: list[Frame] = []  # frames completed while start() waited
         self._counters: collections.Counter[str] = collections.Counter()
+        self._host_cpus = HostCpus(self._read_host_cpus)
 
     # ------------------------------------------------------------------ public API
 
@@ -248,6 +254,7 @@ class XenBackend:
             self._refresh_mapping()
             self._sampler = self._spawn()  # raises BackendError(kind="spawn")
             self._started = True
+            self._host_cpus.poll(self._record)  # never fatal: the count is only reported
             self._await_first_frame()
 
     def _await_first_frame(self) -> None:
@@ -284,7 +291,8 @@ class XenBackend:
                     self._drop_next |= changed
                     if self._prev_rows is not None:
                         self._names_at_refresh = frozenset(self._prev_rows)
-            return Poll(domains=self._domain_infos(), frames=tuple(frames))
+            host_cpus = self._host_cpus.poll(self._record)
+            return Poll(domains=self._domain_infos(), frames=tuple(frames), host_cpus=host_cpus)
 
     def read_caps(self) -> dict[DomainRef, int]:
         with self._lock:
@@ -455,6 +463,14 @@ class XenBackend:
             self._errors.append(error)
 
     # ------------------------------------------------------------------ mapping
+
+    def _read_host_cpus(self) -> int:
+        argv = [self._xl, "info"]
+        out = self._run("host_info", argv)
+        try:
+            return parse_xl_info_cpus(out.stdout)
+        except XenParseError as exc:
+            raise self._parse_error("host_info", argv, exc, out.stderr) from None
 
     def _refresh_pools(self) -> None:
         argv = [self._xl, "cpupool-list"]

@@ -29,6 +29,7 @@ __all__ = [
     "parse_cpupool_list",
     "parse_sched_list",
     "parse_sched_listing",
+    "parse_xl_info_cpus",
     "parse_xl_list",
     "parse_xl_listing",
     "wrong_scheduler_error",
@@ -314,6 +315,19 @@ def parse_cpupool_list(text: str) -> dict[str, str]:
             raise XenParseError(idx + 1, lines[idx], f"duplicate pool {name!r}")
         pools[name] = m["sched"]
     return pools
+
+
+def parse_xl_info_cpus(text: str) -> int:
+    """The host's physical CPUs, `nr_cpus` of `xl info` ("nr_cpus                : 8":
+    the key padded to 23 bytes, then ": "; values such as xen_commandline hold colons)."""
+    for idx, line in enumerate(_lines(text)):
+        key, sep, value = line.partition(":")
+        if sep and key.strip() == "nr_cpus":
+            value = value.strip()
+            if not _is_uint(value) or int(value) < 1:
+                raise XenParseError(idx + 1, line, "nr_cpus is not a positive integer")
+            return int(value)
+    raise XenParseError(0, "", "no nr_cpus line in `xl info`")
 
 
 def parse_sched_list(text: str) -> list[SchedRow]:

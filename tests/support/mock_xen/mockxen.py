@@ -11,6 +11,7 @@ State schema (every key but `domains` is optional)::
     {
       "pools": {"Pool-0": {"sched": "credit2", "cpus": 4}},   # order = cpupool order
       "total_mem_mib": 16384,
+      "free_cpus": 0,                        # xl info: CPUs in no pool (nr_cpus counts them)
       "calls_log": "/tmp/x/calls.jsonl",     # else $VIRESAD_MOCK_XEN_CALLS, else STATE.calls.jsonl
       "xentop": {"delay_s": 0.2},            # mock-only: override the -d sleep (fast tests)
       "domains": [
@@ -268,12 +269,25 @@ def xl_cpupool_list(state: dict) -> bytes:
 
 
 def xl_info(state: dict) -> bytes:
+    """`xl info` in xl_info.c's order (print_info: node, physinfo, xeninfo), a subset of the
+    lines; nr_cpus is the pools' CPUs plus `free_cpus` (CPUs in no pool)."""
     sched = next(iter(pools(state).values())).get("sched", "credit2")
-    ncpus = sum(int(p.get("cpus", 1)) for p in pools(state).values())
+    free = int(state.get("free_cpus", 0))
+    ncpus = sum(int(p.get("cpus", 1)) for p in pools(state).values()) + free
     lines = [
         ("host", "mockhost"),
+        ("release", "6.1.0-28-amd64"),
+        ("machine", "x86_64"),
         ("nr_cpus", str(ncpus)),
+        ("max_cpu_id", str(ncpus - 1)),
+        ("nr_nodes", "1"),
+        ("cores_per_socket", str(ncpus)),
+        ("threads_per_core", "1"),
+        ("cpu_mhz", "2394.454"),
+        ("hw_caps", "178bfbff:f6fa3203:2e500800:040001f3:0000000f:f1bf07a9:00405f4e:00000100"),
+        ("virt_caps", "pv hvm hap"),
         ("total_memory", str(state.get("total_mem_mib", 16384))),
+        ("free_cpus", str(free)),
         ("xen_major", "4"),
         ("xen_minor", "17"),
         ("xen_version", "4.17.7"),
@@ -444,6 +458,8 @@ def xl_run(state: dict, spath: str, args: list[str]) -> tuple[int, bytes, str]:
             return 2, b"", "mock xl cpupool-list: no options are modelled\n"
         return 0, xl_cpupool_list(state), ""
     if sub == "info":
+        if rest:
+            return 2, b"", "mock xl info: no options are modelled\n"
         return 0, xl_info(state), ""
     if sub in ("sched-credit", "sched-credit2"):
         return xl_sched(state, spath, "credit" if sub == "sched-credit" else "credit2", rest)
