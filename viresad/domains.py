@@ -95,6 +95,7 @@ class DomainTracker:
         self._rt_count: dict[str, int] = {}
         self._throttling: dict[DomainRef, Throttling] = {}  # latest read, current domains
         self._throttle_seen: dict[DomainRef, Throttling] = {}  # as of the last interval
+        self.host_cpus: float | None = None  # as the last poll gave it (None: unknown)
 
     def controllable(self, name: str, domid: int) -> bool:
         """Domain-0, excluded domains and domains mid-migration are never controlled."""
@@ -113,6 +114,7 @@ class DomainTracker:
     def observe(self, poll: Poll) -> Observed:
         """Track the domains of one poll, then add its samples to the running interval."""
         forgotten = self._track(poll.domains)
+        self.host_cpus = poll.host_cpus
         n = 0
         rejected: list[Rejected] = []
         for frame in poll.frames:

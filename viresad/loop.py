@@ -59,6 +59,7 @@ class ControlLoop:
         self._caps = CapWriter(backend, metrics, self._errors, state)
         self._status: dict[str, DomainStatus] = {}  # last known values per controlled domain
         self._started = False
+        metrics.interval.set(config.interval)  # a restart-only key: set once
 
     def start(self) -> bool:
         """Start the backend and read the caps found (for on_exit: restore). A tool that
@@ -150,7 +151,13 @@ class ControlLoop:
             stepped = len(step.names)
         self._domains.end_interval()
         status = tuple(self._status[n] for n in sorted(self._status))
-        snapshot = Snapshot(self.interval_index, self.clock.now(), status, stepped=stepped)
+        snapshot = Snapshot(
+            self.interval_index,
+            self.clock.now(),
+            status,
+            stepped=stepped,
+            host_cpus=self._domains.host_cpus,
+        )
         self.metrics.publish(snapshot)
         duration = time.perf_counter() - t0
         self.metrics.intervals.inc()

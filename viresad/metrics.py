@@ -108,6 +108,7 @@ class Snapshot:
     time_s: float
     domains: tuple[DomainStatus, ...] = ()  # every controlled domain, last known values
     stepped: int = 0  # domains whose filter consumed a measurement in this interval
+    host_cpus: float | None = None  # physical CPUs the guests share (None: unknown)
 
 
 class _SnapshotCollector(Collector):
@@ -204,6 +205,12 @@ class _SnapshotCollector(Collector):
             "Domains with a measurement (filter stepped) in the last interval.",
             value=snap.stepped,
         )
+        if snap.host_cpus is not None:
+            yield GaugeMetricFamily(
+                "viresad_host_cpus",
+                "Physical CPUs the guests share, as the backend reads them (1.0 = one pCPU).",
+                value=snap.host_cpus,
+            )
 
 
 class _ProcessCollector(Collector):
@@ -288,6 +295,11 @@ class Metrics:
             "viresad_subsystem_success",
             "Whether the subsystem's last run succeeded (1) or not.",
             ["subsystem"],
+            registry=r,
+        )
+        self.interval = Gauge(
+            "viresad_interval_seconds",
+            "The control interval (config key interval): one control step per interval.",
             registry=r,
         )
         self.last_control = Gauge(

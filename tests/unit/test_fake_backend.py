@@ -7,6 +7,7 @@ import time
 
 import numpy as np
 import pytest
+from support.scripted import interval
 
 from viresad.backends.base import BackendError, DomainRef, Frame
 from viresad.backends.fake import (
@@ -19,6 +20,9 @@ from viresad.backends.fake import (
     response_time_s,
 )
 from viresad.clock import ManualClock
+from viresad.config import Config
+from viresad.loop import ControlLoop
+from viresad.metrics import Metrics
 from viresad.workloads import WL1, WL2
 
 
@@ -139,6 +143,27 @@ def test_poll_before_start_and_after_close():
     assert backend.poll().frames == ()
     with pytest.raises(RuntimeError):
         backend.start()
+
+
+def test_host_cpus_one_per_configured_vcpu():
+    backend, clock = make(dom("a"), dom("b", vcpus=3))
+    assert backend.poll().host_cpus == 5.0  # Domain-0's 1 + 1 + 3
+    backend.add_domain(dom("late", vcpus=2))
+    clock.advance(1.0)
+    assert backend.poll().host_cpus == 5.0  # the host's CPUs, not its guests'
+
+
+def test_host_cpus_and_interval_reach_metrics_through_the_loop():
+    clock = ManualClock()
+    config = Config(interval=3.0)
+    backend = FakeBackend(FakeConfig(domains=(dom("a", vcpus=2),)), clock)
+    metrics = Metrics(process=False)
+    loop = ControlLoop(config, backend, clock, metrics)
+    assert metrics.registry.get_sample_value("viresad_interval_seconds") == 3.0
+    assert metrics.registry.get_sample_value("viresad_host_cpus") is None  # no interval yet
+    loop.start()
+    assert interval(loop, clock).host_cpus == 3.0
+    assert metrics.registry.get_sample_value("viresad_host_cpus") == 3.0
 
 
 # --- caps, backlog and response time -------------------------------------------------------

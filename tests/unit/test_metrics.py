@@ -29,8 +29,10 @@ def render() -> str:
                 DomainStatus("api", 5, "adaptive", 30.0, 30.5, 40, 0.4, c=0.875, saturated=True),
             ),
             stepped=2,
+            host_cpus=8.0,
         )
     )
+    m.interval.set(5.0)
     m.samples.inc(10)
     m.intervals.inc(2)
     m.cap_writes.labels("ok").inc(3)
@@ -55,6 +57,15 @@ def test_metrics_parse_and_vanished_domain_disappears():
     assert m.registry.get_sample_value("viresad_domain_cap_cpus", {"domain": "web"}) is None
     names = {f.name for f in text_string_to_metric_families(render())}
     assert {"viresad_domain_usage_cpus", "viresad_cap_writes", "viresad_build_info"} <= names
+
+
+def test_host_cpus_exported_only_when_the_backend_knows_them():
+    m = Metrics(process=False)
+    m.publish(Snapshot(1, 5.0, host_cpus=12.0))
+    assert m.registry.get_sample_value("viresad_host_cpus") == 12.0
+    m.publish(Snapshot(2, 10.0))  # the backend's last read failed, or it cannot tell
+    assert m.registry.get_sample_value("viresad_host_cpus") is None
+    assert "viresad_host_cpus" not in generate_latest(m.registry).decode()
 
 
 def test_process_metrics_present():
