@@ -46,9 +46,11 @@ tests:
               summary: "No viresad target is scraped (job viresad)"
               runbook_url: "docs/operating.md#viresadmetricsabsent"
 
-  # The gauge holds the Unix time of the last step. h1 steps all along (value = scrape
-  # time); h2's loop stops after 60 s (value stuck at 60); h3 lags 10 s (2 intervals), under
-  # the 3-interval threshold.
+  # The gauge holds the Unix time of the last step; the threshold is 3 of each daemon's
+  # own intervals (viresad_interval_seconds). h1 (5 s) steps all along (value = scrape time);
+  # h2's loop (5 s) stops after 60 s (value stuck at 60); h3 (5 s) lags 10 s, 2 intervals,
+  # under the threshold; h5 lags the same 10 s at a 2-s interval, 5 intervals: fires; h6
+  # (60 s) steps once a minute, its last step up to 45 s old, under its 180 s.
   - interval: 15s
     input_series:
       - series: 'viresad_last_control_timestamp_seconds{job="viresad", instance="h1:9717"}'
@@ -57,16 +59,41 @@ tests:
         values: "0+15x4 60x16"
       - series: 'viresad_last_control_timestamp_seconds{job="viresad", instance="h3:9717"}'
         values: "0 5+15x19"
+      - series: 'viresad_last_control_timestamp_seconds{job="viresad", instance="h5:9717"}'
+        values: "0 5+15x19"
+      - series: 'viresad_last_control_timestamp_seconds{job="viresad", instance="h6:9717"}'
+        values: "0x3 60x3 120x3 180x3 240x3"
+      - series: 'viresad_interval_seconds{job="viresad", instance="h1:9717"}'
+        values: "5x20"
+      - series: 'viresad_interval_seconds{job="viresad", instance="h2:9717"}'
+        values: "5x20"
+      - series: 'viresad_interval_seconds{job="viresad", instance="h3:9717"}'
+        values: "5x20"
+      - series: 'viresad_interval_seconds{job="viresad", instance="h5:9717"}'
+        values: "2x20"
+      - series: 'viresad_interval_seconds{job="viresad", instance="h6:9717"}'
+        values: "60x20"
     alert_rule_test:
       - alertname: ViresadNoControlStep
-        eval_time: 2m  # h2 stale since 90 s: pending
+        eval_time: 1m  # h5 lagging since 15 s: pending
         exp_alerts: []
+      - alertname: ViresadNoControlStep
+        eval_time: 2m  # h2 stale since 90 s: pending
+        exp_alerts:
+          - exp_labels: {severity: critical, job: viresad, instance: "h5:9717"}
+            exp_annotations:
+              summary: "viresad on h5:9717 has completed no control step for more than 3 intervals"
+              runbook_url: "docs/operating.md#viresadnocontrolstep"
       - alertname: ViresadNoControlStep
         eval_time: 4m
         exp_alerts:
           - exp_labels: {severity: critical, job: viresad, instance: "h2:9717"}
             exp_annotations:
               summary: "viresad on h2:9717 has completed no control step for more than 3 intervals"
+              runbook_url: "docs/operating.md#viresadnocontrolstep"
+          - exp_labels: {severity: critical, job: viresad, instance: "h5:9717"}
+            exp_annotations:
+              summary: "viresad on h5:9717 has completed no control step for more than 3 intervals"
               runbook_url: "docs/operating.md#viresadnocontrolstep"
 
   # Scraped every 2 minutes, h4's last step is up to 105 s old at evaluation time, but never
@@ -75,6 +102,8 @@ tests:
     input_series:
       - series: 'viresad_last_control_timestamp_seconds{job="viresad", instance="h4:9717"}'
         values: "0+120x10"
+      - series: 'viresad_interval_seconds{job="viresad", instance="h4:9717"}'
+        values: "5x10"
     alert_rule_test:
       - alertname: ViresadNoControlStep
         eval_time: 17m45s

@@ -4,7 +4,8 @@
 # Unit tests: contrib/prometheus/viresad-rules.test.yml (`promtool test rules`).
 #
 # Assumed: the scrape job of the daemons is named "viresad" (only the two `up` alerts use
-# it; edit their selector if yours differs). The control interval is 5 s (the default).
+# it; edit their selector if yours differs). ViresadNoControlStep reads each daemon's own
+# control interval from viresad_interval_seconds.
 # viresad exports neither a_min nor a_max: the two per-domain alerts infer "held at a bound"
 # from the series it does export, cap vs prediction / c (see the runbook).
 groups:
@@ -32,10 +33,11 @@ groups:
 
       - alert: ViresadNoControlStep
         # At scrape time (the sample's own timestamp, so the scrape interval does not
-        # matter), the last completed control step is more than 3 intervals (3 x 5 s) old.
+        # matter), the last completed control step is more than 3 of the daemon's intervals
+        # (viresad_interval_seconds, its config key `interval`) old.
         expr: >-
           timestamp(viresad_last_control_timestamp_seconds)
-          - viresad_last_control_timestamp_seconds > 3 * 5
+          - viresad_last_control_timestamp_seconds > 3 * viresad_interval_seconds
         for: 1m
         labels:
           severity: critical

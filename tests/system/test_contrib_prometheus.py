@@ -30,8 +30,10 @@ pytestmark = pytest.mark.slow
 SCRAPE_S = 1
 HTTP_TIMEOUT_S = 5
 # Series the demo host cannot have: its fake backend has no faults, no cgroup and only
-# valid samples (a labelled counter has no series before its first count).
+# valid samples (a labelled counter has no series before its first count), and its
+# saturation guard is off (the default).
 NOT_IN_DEMO = {
+    "viresad_domain_guard_probing",
     "viresad_backend_errors_total",
     "viresad_samples_rejected_total",
     "viresad_domain_cfs_periods_total",
@@ -182,6 +184,13 @@ def test_the_per_domain_alerts_see_every_domain(host):
         " - viresad_domain_cap_cpus"
     )
     assert sorted(s["metric"]["domain"] for s in joined) == ["batch", "db", "web"]
+
+
+def test_the_host_cpus_and_the_interval_of_the_demo(host):
+    # config/demo.yaml: Domain-0's vCPU and the guests' 1 + 1 + 2, and `interval: 5`
+    _, prom = host
+    assert [s["value"][1] for s in prom.query("viresad_host_cpus")] == ["5"]
+    assert [s["value"][1] for s in prom.query("viresad_interval_seconds")] == ["5"]
 
 
 def test_viresad_down_goes_pending_when_the_daemon_stops(host):  # last: stops the daemon

@@ -11,6 +11,7 @@ dashboard's queries parsed by it; those tests skip with the reason where promtoo
 
 from __future__ import annotations
 
+import ast
 import re
 import shutil
 import subprocess
@@ -18,6 +19,7 @@ from pathlib import Path
 
 import pytest
 import yaml
+from support.paths import REPO
 from support.promql import (
     OPERATING,
     RULE_TESTS,
@@ -93,6 +95,8 @@ def test_dashboard_shows_what_an_operator_looks_for():
         "viresad_domain_filter_gain",
         "viresad_domain_utilisation_target_ratio",
         "viresad_domain_saturated",
+        "viresad_domain_guard_probing",
+        "viresad_host_cpus",
         "viresad_cap_writes_total",
         "viresad_backend_errors_total",
         "viresad_control_step_duration_seconds_bucket",
@@ -152,6 +156,69 @@ def test_every_alert_has_severity_summary_and_a_runbook_in_operating_md():
         assert page == "docs/operating.md" and anchor in anchors, rule["alert"]
 
 
+# Operations in the backends' code that never reach viresad_backend_errors_total.
+NOT_COUNTED = {
+    "check": "--check prints the cgroup tree's problem as a warning",
+    "close": "libvirt's close at shutdown: its failure is ignored",
+    "create_groups": "the lab's cgroup helpers (testbed), not the daemon's",
+    "remove_groups": "the lab's cgroup helpers (testbed), not the daemon's",
+    "move_pid": "the lab's cgroup helpers (testbed), not the daemon's",
+}
+
+
+def _string_values(node: ast.expr, assigned: dict[str, set[str]]) -> set[str]:
+    if isinstance(node, ast.Constant) and isinstance(node.value, str):
+        return {node.value}
+    return assigned.get(node.id, set()) if isinstance(node, ast.Name) else set()
+
+
+def backend_operations() -> set[str]:
+    """Every operation a backend's errors can be labelled with: the strings its code passes
+    as BackendError's first argument or as a parameter named `operation` (or gives it as a
+    default), directly or through a local name bound to one string (`op = "read_caps"`)."""
+    found: set[str] = set()
+    for path in sorted((REPO / "viresad" / "backends").glob("*.py")):
+        tree = ast.parse(path.read_text())
+        position = {"BackendError": 0}  # callee name -> index of its operation argument
+        assigned: dict[str, set[str]] = {}
+        for node in ast.walk(tree):
+            if isinstance(node, ast.FunctionDef):
+                params = [a.arg for a in node.args.args]
+                if "operation" in params:
+                    bound = 1 if params[0] in ("self", "cls") else 0
+                    position[node.name] = params.index("operation") - bound
+                    defaults = params[len(params) - len(node.args.defaults) :]
+                    for name, default in zip(defaults, node.args.defaults, strict=True):
+                        if name == "operation":
+                            found |= _string_values(default, {})
+            elif isinstance(node, ast.Assign) and len(node.targets) == 1:
+                target = node.targets[0]
+                if isinstance(target, ast.Name):
+                    assigned.setdefault(target.id, set()).update(_string_values(node.value, {}))
+        for node in ast.walk(tree):
+            if not isinstance(node, ast.Call):
+                continue
+            func = node.func
+            name = getattr(func, "attr", None) or getattr(func, "id", None)
+            if name not in position:
+                continue
+            args = node.args[position[name] : position[name] + 1]
+            args += [k.value for k in node.keywords if k.arg == "operation"]
+            for arg in args:
+                found |= _string_values(arg, assigned)
+    return found
+
+
+def test_the_backend_errors_runbook_lists_every_operation():
+    operations = backend_operations()
+    assert set(NOT_COUNTED) <= operations  # the exceptions are still there to except
+    assert {"list", "connect", "host_info", "set_cap"} <= operations  # the scan finds them
+    text = OPERATING.read_text()
+    runbook = text.split("### ViresadBackendErrors", 1)[1].split("\n### ", 1)[0]
+    listed = set(re.findall(r"^\| `([a-z_]+)` \|", runbook, flags=re.MULTILINE))
+    assert operations - set(NOT_COUNTED) | {"loop"} == listed
+
+
 def test_every_alert_is_unit_tested_firing_and_not_firing():
     cases: dict[str, set[bool]] = {}
     for group in yaml.safe_load(RULE_TESTS.read_text())["tests"]:
@@ -193,19 +260,30 @@ def test_promtool_unit_tests_of_the_rules_pass(promtool: str):
     assert "SUCCESS" in done.stdout
 
 
-def test_promtool_unit_tests_fail_for_a_wrong_rule(promtool: str, tmp_path: Path):
-    # The unit tests can fail: with the saturation alert's threshold loosened, they do.
+@pytest.mark.parametrize(
+    ("alert", "right", "wrong"),
+    [
+        # the saturation alert's threshold loosened
+        (
+            "ViresadDomainSaturated",
+            "viresad_domain_usage_cpus >= 0.9 * viresad_domain_cap_cpus",
+            "viresad_domain_usage_cpus >= 0.5 * viresad_domain_cap_cpus",
+        ),
+        # the default interval written in, instead of each daemon's own
+        ("ViresadNoControlStep", "> 3 * viresad_interval_seconds", "> 3 * 5"),
+    ],
+)
+def test_promtool_unit_tests_fail_for_a_wrong_rule(
+    promtool: str, tmp_path: Path, alert: str, right: str, wrong: str
+):
+    # The unit tests can fail: with a rule made wrong, they do, and name its alert.
     text = RULES.read_text()
-    loosened = text.replace(
-        "viresad_domain_usage_cpus >= 0.9 * viresad_domain_cap_cpus",
-        "viresad_domain_usage_cpus >= 0.5 * viresad_domain_cap_cpus",
-    )
-    assert loosened != text
-    (tmp_path / RULES.name).write_text(loosened)
+    assert right in text
+    (tmp_path / RULES.name).write_text(text.replace(right, wrong))
     shutil.copy(RULE_TESTS, tmp_path / RULE_TESTS.name)
     done = _run([promtool, "test", "rules", RULE_TESTS.name], tmp_path)
     assert done.returncode != 0
-    assert "ViresadDomainSaturated" in done.stdout + done.stderr
+    assert alert in done.stdout + done.stderr
 
 
 def test_promtool_parses_every_dashboard_query(promtool: str, tmp_path: Path):
