@@ -2,11 +2,13 @@
 
 Run with `pytest -m deb tests/system/test_deb.py -rs` (.ci/run's Debian-package stage): root,
 debootstrap and Debian's mirror (the first one this machine's apt sources name). The package is
-built from the working tree, the chroot is a fresh copy of a cached `debootstrap --variant=minbase
-bookworm` ($VIRESAD_DEB_CACHE, default /var/cache/viresad-test/deb: rootfs-KEY.tar, plus the
-.debs apt downloaded, so a warm run needs no network), and `apt-get install ./viresad_*.deb`
-resolves the dependencies from Debian 12's archive as on a Dom0. Skips with the reason where
-any of that is missing.
+built from a snapshot of the working tree taken once (the files build-deb.sh would take), and
+every file a test compares with the package, the unit tests run in the chroot among them, comes
+from that same snapshot, not from a tree that may have changed during the build. The chroot is
+a fresh copy of a cached `debootstrap --variant=minbase bookworm` ($VIRESAD_DEB_CACHE, default
+/var/cache/viresad-test/deb: rootfs-KEY.tar, plus the .debs apt downloaded, so a warm run needs
+no network), and `apt-get install ./viresad_*.deb` resolves the dependencies from Debian 12's
+archive as on a Dom0. Skips with the reason where any of that is missing.
 """
 
 from __future__ import annotations
@@ -111,11 +113,34 @@ def base_rootfs() -> Path:
         return tar
 
 
+def snapshot(dest: Path) -> Path:
+    """A copy of the working tree in `dest`: its tracked and untracked-but-not-ignored files
+    (build-deb.sh's choice; a deleted file is skipped), or, without git, all but the build
+    debris."""
+    git = shutil.which("git")
+    if (REPO / ".git").exists() and git is not None:
+        listed = run(
+            [git, "-C", str(REPO), "ls-files", "-z", "--cached", "--others", "--exclude-standard"],
+            60,
+        )
+        assert listed.returncode == 0, listed.stderr
+        for name in filter(None, listed.stdout.split("\0")):
+            source = REPO / name
+            if source.is_file() or source.is_symlink():
+                (dest / name).parent.mkdir(parents=True, exist_ok=True)
+                shutil.copy2(source, dest / name, follow_symlinks=False)
+        return dest
+    debris = (".git", ".venv", "dist", "build", "*.egg-info", "__pycache__")
+    shutil.copytree(REPO, dest, symlinks=True, ignore=shutil.ignore_patterns(*debris))
+    return dest
+
+
 @dataclass(frozen=True)
 class Chroot:
     root: Path
     deb: Path
     simulated: str  # `apt-get install -s ./viresad.deb` with Recommends, before the install
+    src: Path  # the snapshot of the tree the package was built from
 
     def run(self, *args: str, timeout_s: float = 120) -> subprocess.CompletedProcess:
         return run([shutil.which("chroot"), str(self.root), *args], timeout_s, env=CHROOT_ENV)
@@ -147,7 +172,8 @@ def chroot(tmp_path_factory) -> Iterator[Chroot]:
     if reason:
         pytest.skip(f"Debian package test unavailable: {reason}")
     out = tmp_path_factory.mktemp("deb")
-    built = run([str(REPO / "packaging" / "build-deb.sh"), str(out)], 900)
+    src = snapshot(tmp_path_factory.mktemp("tree") / "viresad")
+    built = run([str(src / "packaging" / "build-deb.sh"), str(out)], 900)
     if built.returncode == 3:
         pytest.skip(f"cannot build the package: {built.stderr.strip()}")
     assert built.returncode == 0, built.stderr
@@ -163,10 +189,10 @@ def chroot(tmp_path_factory) -> Iterator[Chroot]:
     shutil.copy(deb, root / "tmp" / deb.name)
     proc = root / "proc"
     mounted = run([shutil.which("mount"), "-t", "proc", "proc", str(proc)], 30).returncode == 0
-    ch = Chroot(root, deb, simulated="")
+    ch = Chroot(root, deb, simulated="", src=src)
     try:
         sim = ch.run("apt-get", "install", "-s", f"/tmp/{deb.name}")
-        ch = Chroot(root, deb, simulated=sim.stdout + sim.stderr)
+        ch = Chroot(root, deb, simulated=sim.stdout + sim.stderr, src=src)
         done = apt_install(ch, f"/tmp/{deb.name}")
         assert done.returncode == 0, f"apt-get install failed:\n{done.stdout}\n{done.stderr}"
         yield ch
@@ -188,7 +214,7 @@ def test_dependencies_are_debian12s(chroot):
     assert versions["python3-prometheus-client"].startswith("0.16"), versions
     assert versions["python3-numpy"].startswith("1:1.24"), versions
     status = chroot.ok("dpkg-query", "-W", "-f", "${Status} ${Version}", "viresad")
-    version = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]["version"]
+    version = tomllib.loads((chroot.src / "pyproject.toml").read_text())["project"]["version"]
     assert status == f"install ok installed {version}"
     # xen-utils is virtual; on Debian 12 apt picks xen-utils-4.17 for it
     assert "Inst xen-utils-4.17 " in chroot.simulated, chroot.simulated[-2000:]
@@ -215,7 +241,7 @@ def test_files_and_conffile(chroot):
     assert conffiles == ["/etc/viresad/host.yaml"]
     # the package's config is config/host.yaml in dry run, nothing else changed
     packaged = yaml.safe_load(chroot.path("/etc/viresad/host.yaml").read_text())
-    shipped = yaml.safe_load((REPO / "config" / "host.yaml").read_text())
+    shipped = yaml.safe_load((chroot.src / "config" / "host.yaml").read_text())
     assert packaged["dry_run"] is True and packaged["backend"] == "xen"
     assert packaged == {**shipped, "dry_run": True}
 
@@ -229,7 +255,7 @@ def test_unit_installed_and_enabled(chroot):
         )
         if p.exists()
     )
-    source = (REPO / "systemd" / "viresad.service").read_text().splitlines()
+    source = (chroot.src / "systemd" / "viresad.service").read_text().splitlines()
     installed = unit.read_text().splitlines()
     changed = [(a, b) for a, b in zip(source, installed, strict=True) if a != b]
     assert changed == [
@@ -256,9 +282,8 @@ def test_daemon_runs_on_debian12_libraries(chroot):
     if not chroot.path("/proc/self").exists():
         pytest.skip("/proc could not be mounted in the chroot (psutil needs it)")
     port = free_port()
-    demo = (
-        (REPO / "config" / "demo.yaml").read_text().replace("127.0.0.1:9717", f"127.0.0.1:{port}")
-    )
+    demo = (chroot.src / "config" / "demo.yaml").read_text()
+    demo = demo.replace("127.0.0.1:9717", f"127.0.0.1:{port}")
     assert f":{port}" in demo
     chroot.path("/tmp/demo.yaml").write_text(demo)
     daemon = subprocess.Popen(
@@ -302,7 +327,7 @@ def test_unit_tests_pass_on_debian12_libraries(chroot):
     assert fetched.returncode == 0, fetched.stdout + fetched.stderr
     src = chroot.path("/tmp/src")
     skip = {".git", ".venv", "dist", "build", "viresad", "viresad.egg-info"}
-    for item in REPO.iterdir():
+    for item in chroot.src.iterdir():  # the tests of the tree the package was built from
         if item.name not in skip and item.is_dir():
             shutil.copytree(item, src / item.name, ignore=shutil.ignore_patterns("__pycache__"))
         elif item.is_file():
