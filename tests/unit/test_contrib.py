@@ -19,7 +19,6 @@ from pathlib import Path
 
 import pytest
 import yaml
-from support.paths import REPO
 from support.promql import (
     OPERATING,
     RULE_TESTS,
@@ -35,6 +34,8 @@ from support.promql import (
     rule_queries,
     rules,
 )
+
+from viresad import backends
 
 PROMTOOL_TIMEOUT_S = 60
 
@@ -177,7 +178,7 @@ def backend_operations() -> set[str]:
     as BackendError's first argument or as a parameter named `operation` (or gives it as a
     default), directly or through a local name bound to one string (`op = "read_caps"`)."""
     found: set[str] = set()
-    for path in sorted((REPO / "viresad" / "backends").glob("*.py")):
+    for path in sorted(Path(backends.__file__).parent.glob("*.py")):  # installed or not
         tree = ast.parse(path.read_text())
         position = {"BackendError": 0}  # callee name -> index of its operation argument
         assigned: dict[str, set[str]] = {}
