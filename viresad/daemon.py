@@ -62,7 +62,7 @@ def make_backend(config: Config) -> tuple[Backend, Clock]:
 # above it): on_exit writes until EXIT_WRITES_S after the signal, then each remaining step
 # (the backend's close, the metrics server's shutdown) is waited for at most its own bound.
 STOP_BUDGET_S = 2.0
-EXIT_WRITES_S = 1.4
+EXIT_WRITES_S = 1.2  # measured: the rest of the stop takes up to 0.7 s on a loaded host
 # Without a state file, what on_exit leaves undone cannot be finished later (no next start
 # nor `viresad restore` knows of it): it writes on, each call bounded by the tool's timeout,
 # up to this long. systemd's unit always has a state directory, so the 2-s stop holds there.
