@@ -7,14 +7,14 @@ import sys
 
 import pytest
 import yaml
-from support.bad_inputs import INVALID
+from support.bad_inputs import BILLION_LAUGHS, INVALID, LONG_LISTS, NOT_CONFIGS
 from support.paths import REPO
 from support.scripted import ScriptedBackend
 
 from viresad import config as config_module
 from viresad.cli import main
 from viresad.clock import ManualClock
-from viresad.config import MAX_CONFIG_BYTES, MAX_DEPTH, MAX_NODES, Config, ConfigError, load
+from viresad.config import MAX_CONFIG_BYTES, MAX_NODES, Config, ConfigError, load
 from viresad.loop import ControlLoop
 from viresad.metrics import Metrics
 
@@ -25,7 +25,7 @@ def test_invalid_config_is_rejected_with_location(tmp_path, capsys, text, fragme
     path.write_text(text)
     assert main(["--config", str(path), "--check"]) == 2
     err = capsys.readouterr().err
-    assert str(path) in err
+    assert all(line.startswith(f"viresad: error: {path}") for line in err.splitlines()), err
     for fragment in fragments:
         assert fragment in err, (fragment, err)
     longest = max(len(line) - len(str(path)) for line in err.splitlines())
@@ -40,17 +40,13 @@ def test_every_problem_is_listed(tmp_path):
     assert len(exc.value.problems) == 4, exc.value.problems
 
 
-def test_missing_unreadable_and_binary_files(tmp_path, capsys):
-    assert main(["--config", str(tmp_path / "nope.yaml"), "--check"]) == 2
-    assert "no such file" in capsys.readouterr().err
-    binary = tmp_path / "bin.yaml"
-    binary.write_bytes(b"backend: fake\n\xff\xfe\x00\x01")
-    assert main(["--config", str(binary), "--check"]) == 2
-    assert f"{binary}:2:1: not valid YAML: not UTF-8 (byte 0xff)" in capsys.readouterr().err
-    directory = tmp_path / "dir.yaml"
-    directory.mkdir()
-    assert main(["--config", str(directory), "--check"]) == 2
-    assert "is a directory, not a regular file" in capsys.readouterr().err
+@pytest.mark.parametrize(("label", "make", "message"), NOT_CONFIGS, ids=[c[0] for c in NOT_CONFIGS])
+def test_what_is_no_config_file_is_refused_in_one_line(tmp_path, capsys, label, make, message):
+    path = tmp_path / "host.yaml"
+    make(path)
+    # a FIFO no writer ever opens: a blocking open() or read() would hang the test here
+    assert main(["--config", str(path), "--check"]) == 2
+    assert capsys.readouterr().err == f"viresad: error: {path}{message}\n"
 
 
 @pytest.mark.skipif(os.geteuid() == 0, reason="root reads files whatever their mode")
@@ -116,26 +112,6 @@ def _problems(path) -> list[str]:
     return exc.value.problems
 
 
-def test_a_fifo_is_refused_without_blocking(tmp_path):
-    fifo = tmp_path / "host.yaml"
-    os.mkfifo(fifo)
-    # no writer ever opens it: a blocking open() or read() would hang the test here
-    assert _problems(fifo) == [f"{fifo}: is a FIFO, not a regular file"]
-
-
-@pytest.mark.parametrize(("device", "kind"), [("/dev/zero", "a character device")])
-def test_a_device_is_refused(device, kind):
-    assert _problems(device) == [f"{device}: is {kind}, not a regular file"]
-
-
-def test_a_file_over_the_size_limit_is_refused_unread(tmp_path):
-    big = tmp_path / "host.yaml"
-    with big.open("wb") as fh:  # 50 MB, sparse: refused from its size
-        fh.truncate(50 * 1024 * 1024)
-    [problem] = _problems(big)
-    assert problem == f"{big}: 52428800 bytes, larger than {MAX_CONFIG_BYTES}: not a config file"
-
-
 def test_a_file_that_grows_past_the_limit_after_stat_is_cut_and_refused(tmp_path, monkeypatch):
     path = tmp_path / "host.yaml"
     path.write_bytes(b"#" * (MAX_CONFIG_BYTES + 10))
@@ -150,11 +126,6 @@ def test_a_file_that_grows_past_the_limit_after_stat_is_cut_and_refused(tmp_path
     assert _problems(path) == [f"{path}: larger than {MAX_CONFIG_BYTES} bytes: not a config file"]
 
 
-BILLION_LAUGHS = "a: &a ['lol','lol','lol','lol','lol','lol','lol','lol','lol']\n" + "".join(
-    f"{chr(98 + i)}: &{chr(98 + i)} [{','.join(['*' + chr(97 + i)] * 9)}]\n" for i in range(8)
-)
-
-
 def test_an_alias_bomb_is_refused(tmp_path):
     path = tmp_path / "host.yaml"
     path.write_text(BILLION_LAUGHS)  # 9^9 = 387 million strings once expanded
@@ -166,14 +137,7 @@ def test_an_alias_bomb_is_refused(tmp_path):
     ), problem
 
 
-@pytest.mark.parametrize(
-    "text",
-    [
-        "exclude: [" + "a," * (4 * MAX_NODES) + "a]\n",  # flow, 0.4 MB
-        "exclude:\n" + "- a\n" * (4 * MAX_NODES),  # block
-        "exclude: [" + "{}," * (4 * MAX_NODES) + "{}]\n",
-    ],
-)
+@pytest.mark.parametrize("text", LONG_LISTS)
 def test_a_flat_file_past_the_value_limit_is_refused_as_it_is_composed(tmp_path, monkeypatch, text):
     """The composer stops at MAX_NODES values: the rest of the file is never made into nodes
     (a 1 MiB list cost 2.7 s and 214 MB when the limit applied to the whole tree)."""
@@ -191,51 +155,6 @@ def test_a_flat_file_past_the_value_limit_is_refused_as_it_is_composed(tmp_path,
     [problem] = _problems(path)
     assert f"not valid YAML: more than {MAX_NODES} values" in problem, problem
     assert made <= MAX_NODES + 10, made
-
-
-@pytest.mark.parametrize(
-    ("text", "fragment"),
-    [
-        ("a: " + "[" * 100 + "]" * 100 + "\n", f"nested deeper than {MAX_DEPTH} levels"),
-        ("a: " + "[" * 5000 + "]" * 5000 + "\n", "nest"),  # libyaml stops at 1000 levels itself
-        ("a:\n" + "".join(" " * i + f"k{i}:\n" for i in range(1, 60)), "nested deeper than"),
-        ("a: &x [*x]\n", "after alias expansion"),  # a cycle
-        ("? [a, b]\n: 1\n", "a key must be a plain value"),
-        ("controller: {p0: 2020-13-45}\n", "cannot read the value '2020-13-45'"),
-        ("controller: {p0: !!int xyz}\n", "cannot read the value 'xyz'"),
-        ("controller: {p0: !!int ''}\n", "cannot read the value ''"),
-        ("controller: {clamp_state: !!bool maybe}\n", "cannot read the value 'maybe'"),
-        ("controller: {p0: !!python/object:os.system x}\n", "could not determine a constructor"),
-        ("controller: {p0: " + "1" * 5000 + "}\n", "cannot read the value"),
-        ("backend: fake\n\x00\n", "not valid YAML"),
-    ],
-)
-def test_yaml_that_once_crashed_or_hung_the_validator(tmp_path, text, fragment):
-    path = tmp_path / "host.yaml"
-    path.write_text(text)
-    problems = _problems(path)
-    assert any(fragment in p for p in problems), problems
-    assert all(p.startswith(f"{path}:") and "\n" not in p for p in problems)
-
-
-@pytest.mark.parametrize(
-    ("text", "fragment"),
-    [
-        ("controller: {p0: " + "1" * 400 + "}\n", "controller.p0: must be a finite number"),
-        ("controller: {p0: 1" + "0" * 400 + ".0}\n", "controller.p0: must be a finite number"),
-        ("sample_period: 1e400\n", "YAML 1.1 reads this as a string"),
-        ("metrics: {listen: 'localhost:²'}\n", "metrics.listen: must be HOST:PORT"),
-        ("metrics: {listen: 'localhost:٩٧١٧'}\n", "metrics.listen: must be HOST:PORT"),
-        ("metrics: {listen: 9717}\n", "metrics.listen: must be a string"),
-        ('"a\\nb": 1\n', "a\\nb: unknown key"),
-    ],
-)
-def test_numbers_and_strings_that_once_crashed_the_validator(tmp_path, text, fragment):
-    path = tmp_path / "host.yaml"
-    path.write_text(text, encoding="utf-8")
-    problems = _problems(path)
-    assert any(fragment in p for p in problems), problems
-    assert all("\n" not in p and len(p) < 400 for p in problems)
 
 
 def test_a_bom_and_crlf_are_read(tmp_path):
