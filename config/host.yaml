@@ -30,10 +30,11 @@ controller:
   predictor: kalman           # adaptive: the paper's filter that predicts
   estimate_v: true            # adaptive: V from the recent spread of usage, never below `v`
   v_window: 24                # adaptive: usage differences behind the V estimate [intervals]
-  target_exceedance: 0.05     # adaptive: wanted share of intervals whose usage reaches the cap
-  error_window: 24            # adaptive: prediction errors behind the choice of c [intervals]
-  c_min: 0.5                  # adaptive: most headroom, allocation <= prediction / c_min; <= c_max
-  c_max: 0.85                 # adaptive: least headroom, allocation >= prediction / c_max
+  target_exceedance: 0.05     # adaptive: wanted share of intervals whose usage exceeds the allocation
+  error_window: 48            # adaptive: prediction errors behind the headroom (their 1 - target quantile) [intervals]
+  calibration_gain: 1         # adaptive: headroom added per exceedance beyond the target, in interquartile ranges of the errors (0: the window's quantile alone)
+  c_min: 0.1                  # adaptive: most headroom, allocation <= prediction / c_min; <= c_max
+  c_max: 1                    # adaptive: least headroom, allocation >= prediction / c_max
   saturation_margin: 0.1      # adaptive: usage >= (1 - margin) x cap counts as saturated
   throttle_threshold: 0.5     # adaptive, cgroup backend: throttled share of CFS periods => saturated
   saturation_growth: 1.5      # adaptive: a saturated domain's next cap >= growth x cap in force

@@ -109,23 +109,30 @@ class FilterParams:
     )
     target_exceedance: float = setting(
         0.05,
-        "adaptive: wanted share of intervals whose usage reaches the cap",
+        "adaptive: wanted share of intervals whose usage exceeds the allocation",
         minimum=0.0,
         maximum=0.5,
         min_open=True,
     )
     error_window: int = setting(
-        24,
-        "adaptive: prediction errors behind the choice of c",
+        48,
+        "adaptive: prediction errors behind the headroom (their 1 - target quantile)",
         unit="intervals",
         minimum=5,
         maximum=MAX_WINDOW,
     )
+    calibration_gain: float = setting(
+        1.0,
+        "adaptive: headroom added per exceedance beyond the target, in interquartile ranges "
+        "of the errors (0: the window's quantile alone)",
+        minimum=0.0,
+        maximum=100.0,
+    )
     c_min: float = setting(
-        0.5, "adaptive: most headroom, allocation <= prediction / c_min; <= c_max", **_SHARE
+        0.1, "adaptive: most headroom, allocation <= prediction / c_min; <= c_max", **_SHARE
     )
     c_max: float = setting(
-        0.85, "adaptive: least headroom, allocation >= prediction / c_max", **_SHARE
+        1.0, "adaptive: least headroom, allocation >= prediction / c_max", **_SHARE
     )
     saturation_margin: float = setting(
         0.1,

@@ -100,12 +100,45 @@ def test_headroom_follows_the_target_exceedance():
     assert tight < 0.06
 
 
-def test_smooth_demand_gets_c_max_noisy_demand_more_headroom():
+def test_smooth_demand_gets_little_headroom_noisy_demand_more():
     rng = np.random.default_rng(2)
     _, c_smooth = exceedance(ADAPTIVE, 50 + rng.normal(0, 0.2, size=300))
     _, c_noisy = exceedance(ADAPTIVE, 50 * rng.lognormal(0, 0.3, size=300))
-    assert c_smooth == ADAPTIVE.c_max
-    assert ADAPTIVE.c_min <= c_noisy < 0.7
+    assert c_smooth > 0.97  # an additive headroom of a few tenths of a point, not 1/c - 1
+    assert ADAPTIVE.c_min <= c_noisy < 0.8
+
+
+@pytest.mark.parametrize("target", [0.01, 0.05, 0.1])
+def test_realised_exceedance_tracks_the_target(target):
+    """The debt's feedback holds the share of intervals over the allocation near the target,
+    on noise and on a demand with steps the window's quantile alone does not foresee."""
+    rng = np.random.default_rng(7)
+    level = np.repeat(rng.uniform(30, 70, size=20), 100)  # a new level every 100 intervals
+    demand = level * rng.lognormal(0, 0.1, size=2000)
+    realised, _ = exceedance(replace(ADAPTIVE, target_exceedance=target), demand)
+    assert abs(realised - target) < 0.01
+    without, _ = exceedance(
+        replace(ADAPTIVE, target_exceedance=target, calibration_gain=0.0), demand
+    )
+    assert abs(realised - target) < abs(without - target)
+
+
+def test_debt_is_bounded():
+    debt = np.zeros(3)
+    for _ in range(100):
+        debt = ad.next_debt(debt, np.array([1.0, 0.0, 0.0]), np.array([0.05, 0.05, 0.0]))
+    assert debt.tolist() == [ad.DEBT, -ad.CREDIT, 0.0]
+
+
+def test_without_a_cap_usage_near_the_allocation_is_not_saturation():
+    """Replay of an uncapped trace: the usage is the demand, nothing is censored."""
+    bank, slot = one(ADAPTIVE)
+    for _ in range(10):
+        r = bank.step(slot, np.array([50.0]))
+    r = bank.step(slot, np.array([r.allocation[0]]))
+    assert not r.saturated[0]
+    r = bank.step(slot, np.array([r.allocation[0]]), np.array([r.allocation[0]]))
+    assert r.saturated[0]  # the same usage at a cap in force is
 
 
 def test_caps_fall_by_at_most_max_drop_per_interval():

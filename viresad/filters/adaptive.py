@@ -5,20 +5,29 @@ The paper fixes the headroom (c = 0.8) and reads a capped domain's usage as its 
 at its cap shows usage = cap whatever its demand (the measurement is censored). Per
 interval k, per domain (aligned arrays, percent of one pCPU):
 
-1. saturation   s(k) = y(k) >= (1 - saturation_margin) cap(k), or, where the backend counts
-                CFS throttling, throttled(k) >= throttle_threshold.
+1. saturation   s(k) = y(k) >= (1 - saturation_margin) cap(k) where a cap was in force, or,
+                where the backend counts CFS throttling, throttled(k) >= throttle_threshold
+                (without a cap, as in the replay of an uncapped trace, y(k) is the demand).
 2. censoring    when s(k), y(k) is only a lower bound on demand: bank.py skips the filter's
                 update, x(k|k) = max(x(k|k-1), y(k)) and P(k|k) = P(k|k-1) (nothing learnt).
 3. noise V      with estimate_v, V(k) = max(v, (1.4826 MAD(z))^2 / 2) over the last v_window
                 differences z = y(k) - y(k-1): the spread of y about a slowly moving level.
                 MAD ignores the few large z of a step, which W of eq. (variance) still sees,
                 so the gain stays near 1 across a step and drops where usage is noisy.
-4. headroom     r(k) = x(k|k-1) / d(k), the largest c that would have covered interval k,
-                with d(k) = y(k), or max(y(k), cap(k)) when saturated; intervals whose d(k)
-                is at or below a_min need no headroom and give no r. c(k+1) is the
-                target_exceedance quantile of the last error_window r's, in [c_min, c_max];
-                the configured c until MIN_ERRORS r's exist.
-5. allocation   eq. (stoch4) with c(k+1); then raise quickly (a saturated domain gets at least
+4. headroom     conformal, additive: e(k) = y(k) - x(k|k-1), the error of the prediction made
+                for interval k (a lower bound when saturated), joins the last error_window
+                e's; an exceedance is usage above the allocation in force (where the cap is
+                known: the saturation test, as the usage cannot pass the cap). The debt
+                D(k) = clip(D(k-1) + exceeded(k) - p, -CREDIT, DEBT), p = target_exceedance,
+                is the integral of the realised minus the wanted exceedance (adaptive
+                conformal inference's feedback, Gibbs & Candes 2021, in its quantile-tracking
+                form). The headroom is
+                  q(k+1) = Q_{1-p}(e) + calibration_gain x IQR(e) x D(k),
+                the (1 - p) quantile of the window, moved by the debt in units of the
+                window's interquartile range (at least MIN_SPREAD_PCT).
+5. allocation   x(k+1|k) + q(k+1) within [x(k+1|k) / c_max, x(k+1|k) / c_min], given to eq.
+                (stoch4) as c(k+1) = x(k+1|k) / that (the configured c until MIN_ERRORS
+                e's exist); then raise quickly (a saturated domain gets at least
                 saturation_growth x cap(k)) and lower slowly (at least (1 - max_drop) x
                 cap(k)); finally [a_min, a_max].
 """
@@ -33,7 +42,12 @@ import numpy as np
 
 from viresad.params import FilterParams
 
-MIN_ERRORS = 5  # r's before the quantile replaces the configured c
+MIN_ERRORS = 5  # errors before the quantile replaces the configured c
+MIN_SPREAD_PCT = 1.0  # the debt's unit: an IQR of at least 1 % (integer-percent traces)
+# The debt's range, in exceedances: a domain below its target (at a_min, idle) saves at most
+# CREDIT exceedances to spend later; one above it (demand past a_max) owes at most DEBT.
+CREDIT = 1.0
+DEBT = 5.0
 MAD_TO_SIGMA = 1.4826  # MAD of a normal distribution x this = its standard deviation
 HINF_V_SHARE = 0.9  # an estimated V stays below 0.9 / theta: H-infinity needs theta V < 1
 
@@ -44,9 +58,11 @@ def saturated(
     margin: np.ndarray,
     throttled: np.ndarray,
     threshold: np.ndarray,
+    cap_known: np.ndarray | bool = True,
 ) -> np.ndarray:
-    """Step 1. `throttled` is the interval's throttled share of CFS periods, NaN if unknown."""
-    at_cap = usage >= (1.0 - margin) * cap
+    """Step 1. `throttled` is the interval's throttled share of CFS periods, NaN if unknown.
+    Without a cap in force (replay of an uncapped trace) the usage is the demand itself."""
+    at_cap = cap_known & (usage >= (1.0 - margin) * cap)
     with np.errstate(invalid="ignore"):
         throttling = np.nan_to_num(throttled, nan=0.0) >= threshold
     return at_cap | throttling
@@ -55,16 +71,8 @@ def saturated(
 def row_quantile(values: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Per row, the q-quantile (linear interpolation) of the row's non-NaN values, and their
     count; rows without values give NaN. `q` has one entry per row."""
-    ordered = np.sort(values, axis=1)  # NaN sorts last
-    count = np.count_nonzero(~np.isnan(values), axis=1)
-    pos = q * np.maximum(count - 1, 0)
-    lo = np.floor(pos).astype(np.int64)
-    hi = np.minimum(lo + 1, np.maximum(count - 1, 0))
-    rows = np.arange(len(values))
-    frac = pos - lo
-    with np.errstate(invalid="ignore"):
-        out = ordered[rows, lo] * (1.0 - frac) + ordered[rows, hi] * frac
-    return np.where(count > 0, out, np.nan), count
+    out, count = _row_quantiles(values, np.asarray(q, dtype=float)[None, :])
+    return out[0], count
 
 
 def robust_noise_variance(
@@ -85,34 +93,59 @@ def robust_noise_variance(
     return np.where(n >= 3, np.maximum(v_floor, np.nan_to_num(v_hat, nan=0.0)), v_floor)
 
 
-def needed_c(
-    prior: np.ndarray,
-    usage: np.ndarray,
-    cap: np.ndarray,
-    is_saturated: np.ndarray,
-    a_min: np.ndarray,
+def exceeded(
+    usage: np.ndarray, in_force: np.ndarray, cap_known: np.ndarray, is_saturated: np.ndarray
 ) -> np.ndarray:
-    """Step 4's r(k); NaN where the interval's demand bound is within a_min."""
-    demand = np.where(is_saturated, np.maximum(usage, cap), usage)
-    with np.errstate(all="ignore"):
-        r = prior / demand
-    return np.where(demand > a_min, r, np.nan)
+    """Step 4's exceedance: usage above the allocation in force; where a cap was in force
+    the usage cannot pass it, so there the saturation test says it."""
+    return np.where(cap_known, is_saturated, usage > in_force)
+
+
+def next_debt(debt: np.ndarray, was_exceeded: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """Step 4's D(k): the realised minus the wanted exceedance, integrated, in [-CREDIT, DEBT]."""
+    return np.clip(debt + was_exceeded - target, -CREDIT, DEBT)
 
 
 def choose_c(
-    r_newest_first: np.ndarray,
+    e_newest_first: np.ndarray,
     error_window: np.ndarray,
     target: np.ndarray,
+    debt: np.ndarray,
+    gain: np.ndarray,
+    prediction: np.ndarray,
     c_default: np.ndarray,
     c_min: np.ndarray,
     c_max: np.ndarray,
 ) -> np.ndarray:
-    """Step 4's c(k+1) from each row's last error_window r's (NaN = no r that interval)."""
-    cols = np.arange(r_newest_first.shape[1])[None, :]
-    r = np.where(cols < error_window[:, None], r_newest_first, np.nan)
-    quantile, count = row_quantile(r, target)
-    c = np.where(count >= MIN_ERRORS, quantile, c_default)
+    """Steps 4-5: c(k+1) = x(k+1|k) / (x(k+1|k) + q(k+1)), within [c_min, c_max], from each
+    row's last error_window errors (NaN = none that interval)."""
+    cols = np.arange(e_newest_first.shape[1])[None, :]
+    e = np.where(cols < error_window[:, None], e_newest_first, np.nan)
+    levels = np.stack([1.0 - target, np.full(len(e), 0.25), np.full(len(e), 0.75)])
+    (quantile, low, high), count = _row_quantiles(e, levels)
+    spread = np.maximum(np.nan_to_num(high - low), MIN_SPREAD_PCT)
+    wanted = prediction + quantile + gain * spread * debt
+    with np.errstate(divide="ignore", invalid="ignore"):
+        c = prediction / wanted
+    # a non-positive allocation wanted (or prediction): the least headroom
+    c = np.where((wanted > 0) & (prediction > 0), c, c_max)
+    c = np.where(count >= MIN_ERRORS, c, c_default)
     return np.clip(c, c_min, c_max)
+
+
+def _row_quantiles(values: np.ndarray, qs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """row_quantile at several levels (qs: (levels, rows)) from one sort of the rows."""
+    ordered = np.sort(values, axis=1)  # NaN sorts last
+    count = np.count_nonzero(~np.isnan(values), axis=1)
+    last = np.maximum(count - 1, 0)
+    pos = qs * last
+    lo = np.floor(pos).astype(np.int64)
+    hi = np.minimum(lo + 1, last)
+    rows = np.arange(len(values))
+    frac = pos - lo
+    with np.errstate(invalid="ignore"):
+        out = ordered[rows, lo] * (1.0 - frac) + ordered[rows, hi] * frac
+    return np.where(count > 0, out, np.nan), count
 
 
 def shape_allocation(
@@ -152,7 +185,9 @@ class Inactive:
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         return x, p_post, gain
 
-    def headroom(self, c: np.ndarray, x_prior: np.ndarray, y: np.ndarray) -> np.ndarray:
+    def headroom(
+        self, c: np.ndarray, x_prior: np.ndarray, y: np.ndarray, prediction: np.ndarray
+    ) -> np.ndarray:
         return c
 
     def shape(self, alloc: np.ndarray) -> np.ndarray:
@@ -168,14 +203,17 @@ class Steps:
     adaptive: np.ndarray  # which stepped domains run filter: adaptive
     par: Mapping[str, np.ndarray]  # the stepped domains' parameters, by FilterParams field
     cap: np.ndarray  # the cap in force; the bank's own allocation where unknown
+    cap_known: np.ndarray  # a cap was in force (the usage is censored at it)
+    in_force: np.ndarray  # the bank's allocation for the interval just measured
     saturated: np.ndarray  # step 1
     y_seen: np.ndarray  # step 2: the usage the filter is given
     v_window: np.ndarray
     v_max: np.ndarray  # v_ceiling of each domain
     estimate_v: np.ndarray
     error_window: np.ndarray
-    r_hist: np.ndarray  # the bank's r(k) history, newest first, every slot
-    rows: slice | np.ndarray  # the stepped domains' rows of r_hist
+    e_hist: np.ndarray  # the bank's e(k) history, newest first, every slot
+    debt: np.ndarray  # the bank's D(k), every slot
+    rows: slice | np.ndarray  # the stepped domains' rows of e_hist and debt
 
     @classmethod
     def start(
@@ -192,20 +230,22 @@ class Steps:
         v_max: np.ndarray,
         estimate_v: np.ndarray,
         error_window: np.ndarray,
-        r_hist: np.ndarray,
+        e_hist: np.ndarray,
+        debt: np.ndarray,
         rows: slice | np.ndarray,
     ) -> Steps:
         """Step 1; then step 2's bound: a saturated domain's usage is a lower bound on its
         demand, what was seen, or what was already believed if more."""
         cap_now = in_force if cap is None else np.asarray(cap, dtype=float)
-        cap_now = np.where(np.isfinite(cap_now), cap_now, in_force)
+        known = np.isfinite(cap_now) if cap is not None else np.zeros(len(y), dtype=bool)
+        cap_now = np.where(known, cap_now, in_force)
         share = np.full(len(y), np.nan) if throttled is None else np.asarray(throttled, float)
         sat = adaptive & saturated(
-            y, cap_now, par["saturation_margin"], share, par["throttle_threshold"]
+            y, cap_now, par["saturation_margin"], share, par["throttle_threshold"], known
         )
         y_seen = np.where(sat, np.maximum(y, x_prior), y)
-        slot_state = (v_window, v_max, estimate_v, error_window, r_hist, rows)
-        return cls(adaptive, par, cap_now, sat, y_seen, *slot_state)
+        slot_state = (v_window, v_max, estimate_v, error_window, e_hist, debt, rows)
+        return cls(adaptive, par, cap_now, known, in_force, sat, y_seen, *slot_state)
 
     def noise_variance(self, v: np.ndarray, z_hist: np.ndarray, count: np.ndarray) -> np.ndarray:
         """Step 3: V where estimate_v, from the bank's difference history, in [v, v_max]."""
@@ -225,16 +265,31 @@ class Steps:
             np.where(sat, 0.0, gain),
         )
 
-    def headroom(self, c: np.ndarray, x_prior: np.ndarray, y: np.ndarray) -> np.ndarray:
-        """Step 4: r(k) of the prediction made for this interval joins the history; c(k+1)."""
+    def headroom(
+        self, c: np.ndarray, x_prior: np.ndarray, y: np.ndarray, prediction: np.ndarray
+    ) -> np.ndarray:
+        """Steps 4-5: e(k) of the prediction made for this interval joins the history, the
+        exceedance moves the debt; c(k+1) for x(k+1|k)."""
         p = self.par
-        r_hist = self.r_hist[self.rows]  # a view when rows is a slice
-        r_hist[:, 1:] = r_hist[:, :-1]
-        r_hist[:, 0] = needed_c(x_prior, y, self.cap, self.saturated, p["a_min"])
+        e_hist = self.e_hist[self.rows]  # a view when rows is a slice
+        e_hist[:, 1:] = e_hist[:, :-1]
+        e_hist[:, 0] = y - x_prior
+        over = exceeded(y, self.in_force, self.cap_known, self.saturated)
+        debt = next_debt(self.debt[self.rows], over, p["target_exceedance"])
+        debt = np.where(self.adaptive, debt, 0.0)
+        self.debt[self.rows] = debt
         if not isinstance(self.rows, slice):
-            self.r_hist[self.rows] = r_hist
+            self.e_hist[self.rows] = e_hist
         chosen = choose_c(
-            r_hist, self.error_window, p["target_exceedance"], c, p["c_min"], p["c_max"]
+            e_hist,
+            self.error_window,
+            p["target_exceedance"],
+            debt,
+            p["calibration_gain"],
+            prediction,
+            c,
+            p["c_min"],
+            p["c_max"],
         )
         return np.where(self.adaptive, chosen, c)
 

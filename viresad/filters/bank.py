@@ -133,6 +133,7 @@ class SisoBank:
                 "target_exceedance",
                 "c_min",
                 "c_max",
+                "calibration_gain",
                 "saturation_margin",
                 "throttle_threshold",
                 "saturation_growth",
@@ -146,7 +147,7 @@ class SisoBank:
         self._size = 0
         self._free: list[int] = []
         self._tmax = 2  # columns of z_hist: the longest window or v_window in use
-        self._emax = 1  # columns of r_hist: the longest error_window in use
+        self._emax = 1  # columns of e_hist: the longest error_window in use
         self._alloc_arrays(max(capacity, 1))
         self.guard = Guard(self.capacity)
 
@@ -164,7 +165,8 @@ class SisoBank:
         self.v_window = np.full(cap, 3, dtype=np.int64)
         self.v_max = np.full(cap, np.inf)
         self.error_window = np.full(cap, 5, dtype=np.int64)
-        self.r_hist = np.full((cap, self._emax), np.nan)  # adaptive's r, newest first
+        self.e_hist = np.full((cap, self._emax), np.nan)  # adaptive's errors, newest first
+        self.debt = np.zeros(cap)  # adaptive's D(k)
         self.par = {name: f() for name in self._PARAM_FIELDS}
         self.p_post, self.x_prior, self.p_prior = f(), f(), f()
         self.y_prev, self.alloc = f(), f()
@@ -252,7 +254,8 @@ class SisoBank:
         self.z_count[slot] = 0
         self.z_hist[slot] = 0.0
         self.y_prev[slot] = 0.0
-        self.r_hist[slot] = np.nan
+        self.e_hist[slot] = np.nan
+        self.debt[slot] = 0.0
         self.guard.reset(slot)
         self.alloc[slot] = allocate(
             p["x0"][slot], 0.0, p["c"][slot], p["a_min"][slot], p["a_max"][slot], False
@@ -312,7 +315,7 @@ class SisoBank:
         prediction, p_next = x, p_post + w
 
         # 4. allocate a(k+1), eq. (stoch4), with adaptive's headroom c and move limits
-        c = adapt.headroom(p["c"], x_prior, y)
+        c = adapt.headroom(p["c"], x_prior, y, prediction)
         alloc = adapt.shape(allocate(prediction, y, c, p["a_min"], p["a_max"], self.floor[s]))
         if guard is not None:  # guard.py steps 5 and 2: keep apart from pinned, probe
             alloc = guard.allocate(alloc, prediction, p)
@@ -355,7 +358,8 @@ class SisoBank:
             v_max=self.v_max[s],
             estimate_v=self.estimate_v[s],
             error_window=self.error_window[s],
-            r_hist=self.r_hist,
+            e_hist=self.e_hist,
+            debt=self.debt,
             rows=s,
         )
 
