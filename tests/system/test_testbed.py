@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import collections
 import io
+import json
 import math
 import random
 import statistics
@@ -13,6 +14,7 @@ from pathlib import Path
 import pytest
 
 from viresad.lab.testbed import app as app_mod
+from viresad.lab.testbed import db as db_mod
 from viresad.lab.testbed.client import (
     BACK,
     PAGES,
@@ -23,6 +25,7 @@ from viresad.lab.testbed.client import (
     window_metrics,
 )
 from viresad.lab.testbed.run import (
+    DEFAULT_SCALE,
     pid_alive,
     run_testbed,
     schedule,
@@ -57,10 +60,14 @@ class StubCursor:
             self.rows = [("Item 1",)] if params[0] == 1 else []
         elif s.startswith("SELECT i.id, i.name, i.description"):
             self.rows = (
-                [(1, "Item 1", "desc", 10, 1, None, 2, 12, "t0", "t1", 3, "user3")]
+                [(1, "Item 1", "desc", 10, 2, None, "t0", "t1", 3, "user3")]
                 if params[0] == 1
                 else []
             )
+        elif s.startswith("SELECT max(bid), count(*) FROM bids"):
+            self.rows = [(12, 7)]
+        elif s.startswith("SELECT bid, qty FROM bids"):
+            self.rows = [(12, 1), (11, 1)]
         elif "FROM items i" in s:
             self.rows = [(i, f"Item {i}", 10, 11, 2, "t1") for i in range(3)]
         elif s.startswith("SELECT u.nickname"):
@@ -294,6 +301,51 @@ def test_schedule_scales_the_papers_clients():
     assert target(50) == 600 and target(124) == 600 and target(125) == 350
     assert target(150) == 600 and target(225) == 350
     assert schedule("wl1", 1.0)(60) == 1200
+    assert schedule("wl2", 0.5, static_clients=900)(60) == 900
+    assert schedule("wl1", 0.5, static_clients=900)(0) == 900
+
+
+def test_view_item_reads_the_bids():
+    conn = StubConn()
+    status, body = call(app_mod.make_app(lambda: conn), "/ViewItem", "itemId=1")
+    assert status == "200 OK"
+    sqls = [" ".join(sql.split()) for sql, _ in conn.log]
+    assert any(s.startswith("SELECT max(bid), count(*) FROM bids WHERE item_id") for s in sqls)
+    # quantity 2: the two winning bids are listed; the price is the maximum bid
+    assert "Winning bid" in body and "<td>12</td>" in body and ">7</a>" in body
+
+
+def test_searches_use_the_databases_clock():
+    conn = StubConn()
+    app = app_mod.make_app(lambda: conn)
+    call(app, "/SearchItemsInCategory", "category=1")
+    call(app, "/SearchItemsInRegion", "category=1&region=1")
+    searches = [sql for sql, _ in conn.log if "ORDER BY i.end_date LIMIT" in sql]
+    assert len(searches) == 2
+    assert all(
+        "end_date >= auction_now()" in sql and "now()" not in sql.replace("auction_now()", "")
+        for sql in searches
+    )
+
+
+def test_database_key_and_readiness(tmp_path):
+    sizes = db_mod.Sizes()
+    assert sizes.key == db_mod.Sizes().key
+    assert db_mod.Sizes(items=1000).key != sizes.key
+    data = tmp_path / sizes.key
+    data.mkdir()
+    assert not db_mod.ready(data, sizes)  # nothing generated yet
+    (data / "PG_VERSION").write_text("15\n")
+    (data / db_mod.READY).write_text(json.dumps({"key": db_mod.Sizes(items=5).key}))
+    assert not db_mod.ready(data, sizes)  # another database's
+    (data / db_mod.READY).write_text(json.dumps({"key": sizes.key}))
+    assert db_mod.ready(data, sizes)
+    assert db_mod.ids(sizes) == {
+        "users": sizes.users,
+        "items": sizes.items,
+        "categories": sizes.categories,
+        "regions": sizes.regions,
+    }
 
 
 def test_oracle_and_unknown_controllers_are_refused():
@@ -332,21 +384,26 @@ def _leftovers() -> list[Path]:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("controller", ["kalman", "static"])
-def test_real_run(controller):
+@pytest.mark.parametrize(
+    ("controller", "mimo"), [("kalman", False), ("static", False), ("kalman", True)]
+)
+def test_real_run(controller, mimo):
     reason = testbed_unavailable_reason()
     if reason is not None:
         pytest.skip(reason)
     before = set(_leftovers())
     params = FilterParams()
-    res = run_testbed(controller, "wl1", 1, params, duration_s=60.0)
+    res = run_testbed(controller, "wl1", 1, params, duration_s=60.0, mimo=mimo)
     assert len(res.rows) == 12
     assert {k for r in res.rows for k in r} == ROW_KEYS
     assert res.summary.completed_requests > 0
     assert sum(r["completed_requests"] for r in res.rows) == res.summary.completed_requests
     assert any(r["mrt_s"] > 0 for r in res.rows)
     assert all(r["web_usage_pct"] > 0 for r in res.rows[1:])
-    assert res.rows[0]["clients"] == 350
+    assert res.rows[0]["clients"] == round(WL1.base_clients * DEFAULT_SCALE)
+    # the database was generated once (or before) and reused: prepared, not re-created
+    assert db_mod.ready(db_mod.DATA_ROOT / db_mod.Sizes().key, db_mod.Sizes())
+    assert res.db_prepare["size_mb"] > 100 and res.db_prepare["dead_tuples"] == 0
     if controller == "static":
         for r in res.rows:
             assert r["web_allocation_pct"] == params.a_max
@@ -359,3 +416,25 @@ def test_real_run(controller):
     assert [p for p in res.pids if pid_alive(p)] == []
     assert res.group_dirs and not any(d.exists() for d in res.group_dirs)
     assert set(_leftovers()) == before
+
+
+@pytest.mark.parametrize("version", [1, 2])
+def test_cpu_shares_reach_the_tiers_parent(tmp_path, version):
+    """A weight counts among siblings: the tiers' parent gets their sum, so raised shares
+    outweigh the machine's other processes and not just each other."""
+    from support.cgroup_tree import Tree
+
+    from viresad.backends.cgroup import CgroupConfig
+    from viresad.lab.testbed.run import _set_weight
+
+    tree = Tree(tmp_path, version)
+    tree.add("tb/web")
+    tree.add("tb/db")
+    cg = CgroupConfig(root=str(tmp_path), domains=(("web", "tb/web"), ("db", "tb/db")))
+    _set_weight(cg, 4096)
+    name = "cpu.shares" if version == 1 else "cpu.weight"
+    got = {rel: (tree.cpu / rel / name).read_text().strip() for rel in ("tb", "tb/web", "tb/db")}
+    if version == 1:
+        assert got == {"tb": "8192", "tb/web": "4096", "tb/db": "4096"}
+    else:
+        assert got == {"tb": "800", "tb/web": "400", "tb/db": "400"}

@@ -7,6 +7,14 @@ Pages (GET, read-only; the names of RUBiS's servlets): `/` (Home), `/Browse`,
 `/AboutMe?userId=` (RUBiS asks for a login there; this read-only variant takes the id).
 Unknown paths are 404, bad or missing ids 400, a database error 500.
 
+The queries are those of RUBiS's PHP pages for the same page (db.py has RUBiS's schema and
+indexes): the searches filter the open items (`end_date >= auction_now()`, the database's
+own clock, db.py) of a category, or of a category whose sellers live in a region, sort them
+by end date and page with LIMIT/OFFSET; ViewItem reads the item, its seller, and its
+maximum bid and bid count from the bids; ViewUserInfo joins the comments to their authors;
+ViewBidHistory joins the bids to their bidders; AboutMe adds the items sold, bid on (with
+the user's highest bid) and bought.
+
 `make_app(connect)` builds the app over any DB-API connection factory whose cursors take
 `%s` placeholders (psycopg 3 in the testbed; the tests pass a stub). The module-level
 `application` (for `gunicorn viresad.lab.testbed.app:application`) connects with psycopg to
@@ -140,9 +148,10 @@ class Pages:
         row = cur.fetchone()
         if row is None:
             raise BadRequest(f"no category {category}")
+        # RUBiS's SearchItemsByCategory: the open items of the category by end date
         cur.execute(
             f"SELECT {ITEM_COLS} FROM items i WHERE i.category = %s AND "
-            "i.end_date >= now() ORDER BY i.end_date LIMIT %s OFFSET %s",
+            "i.end_date >= auction_now() ORDER BY i.end_date LIMIT %s OFFSET %s",
             (category, PAGE_SIZE, page * PAGE_SIZE),
         )
         rows = cur.fetchall()
@@ -178,7 +187,7 @@ class Pages:
         category, region, page = _int(q, "category"), _int(q, "region"), _int(q, "page", 0)
         cur.execute(
             f"SELECT {ITEM_COLS} FROM items i JOIN users u ON u.id = i.seller "
-            "WHERE i.category = %s AND u.region = %s AND i.end_date >= now() "
+            "WHERE i.category = %s AND u.region = %s AND i.end_date >= auction_now() "
             "ORDER BY i.end_date LIMIT %s OFFSET %s",
             (category, region, PAGE_SIZE, page * PAGE_SIZE),
         )
@@ -190,27 +199,38 @@ class Pages:
         item = _int(q, "itemId")
         cur.execute(
             "SELECT i.id, i.name, i.description, i.initial_price, i.quantity, "
-            "i.buy_now, i.nb_of_bids, i.max_bid, i.start_date, i.end_date, u.id, "
-            "u.nickname FROM items i JOIN users u ON u.id = i.seller WHERE i.id = %s",
+            "i.buy_now, i.start_date, i.end_date, u.id, u.nickname "
+            "FROM items i JOIN users u ON u.id = i.seller WHERE i.id = %s",
             (item,),
         )
         r = cur.fetchone()
         if r is None:
             raise BadRequest(f"no item {item}")
+        # RUBiS's ViewItem reads the maximum bid and the bid count from the bids
+        cur.execute("SELECT max(bid), count(*) FROM bids WHERE item_id = %s", (item,))
+        max_bid, nb_bids = cur.fetchone() or (None, 0)
+        winners = ""
+        if r[4] > 1 and nb_bids:  # several units: the current winning bids
+            cur.execute(
+                "SELECT bid, qty FROM bids WHERE item_id = %s ORDER BY bid DESC LIMIT %s",
+                (item, r[4]),
+            )
+            winners = _table(("Winning bid", "Qty"), ((_e(b), _e(n)) for b, n in cur.fetchall()))
         return _e(r[1]), [
             f"<p>{_e(r[2])}</p>",
             _table(
                 ("Field", "Value"),
                 [
-                    ("Current price", _e(r[7] or r[3])),
+                    ("Current price", _e(max_bid or r[3])),
                     ("Quantity", _e(r[4])),
                     ("Buy now", _e(r[5] if r[5] is not None else "-")),
-                    ("Bids", f'<a href="/ViewBidHistory?itemId={r[0]}">{_e(r[6])}</a>'),
-                    ("Started", _e(r[8])),
-                    ("Ends", _e(r[9])),
-                    ("Seller", f'<a href="/ViewUserInfo?userId={r[10]}">{_e(r[11])}</a>'),
+                    ("Bids", f'<a href="/ViewBidHistory?itemId={r[0]}">{_e(nb_bids)}</a>'),
+                    ("Started", _e(r[6])),
+                    ("Ends", _e(r[7])),
+                    ("Seller", f'<a href="/ViewUserInfo?userId={r[8]}">{_e(r[9])}</a>'),
                 ],
             ),
+            winners,
         ]
 
     @staticmethod
@@ -289,18 +309,27 @@ class Pages:
             f"SELECT {ITEM_COLS} FROM items i WHERE i.seller = %s ORDER BY i.end_date", (user,)
         )
         selling = _items_table(cur.fetchall())
+        # RUBiS's AboutMe: the items the user bid on, with the user's own highest bid
         cur.execute(
-            f"SELECT DISTINCT {ITEM_COLS} FROM items i JOIN bids b ON b.item_id = i.id "
-            "WHERE b.user_id = %s ORDER BY i.end_date",
+            f"SELECT {ITEM_COLS}, max(b.bid) FROM items i JOIN bids b ON b.item_id = i.id "
+            "WHERE b.user_id = %s GROUP BY i.id ORDER BY i.end_date",
             (user,),
         )
         bidding = _items_table(cur.fetchall())
+        cur.execute(
+            f"SELECT {ITEM_COLS} FROM items i JOIN buy_now n ON n.item_id = i.id "
+            "WHERE n.buyer_id = %s ORDER BY n.date DESC",
+            (user,),
+        )
+        bought = _items_table(cur.fetchall())
         return title.replace("Information about", "About"), [
             *body,
             "<h2>Items you sell</h2>",
             selling,
             "<h2>Items you bid on</h2>",
             bidding,
+            "<h2>Items you bought</h2>",
+            bought,
         ]
 
 

@@ -1,24 +1,39 @@
-"""The database tier: a private PostgreSQL cluster and the auction data generated at start.
+"""The database tier: a private PostgreSQL cluster holding RUBiS-like auction data.
 
-`PostgresCluster` runs `initdb` and the `postgres` server as the `postgres` user (the
-server refuses root) on a fresh private data directory, listening on 127.0.0.1 and a
-port of its own, with its Unix socket inside the data directory: it never touches the
-machine's own clusters. The server runs in the foreground as a child of the testbed
-(no pg_ctl daemonizing), so the testbed can place it in the db cgroup before it forks its
-backends (they inherit the group) and always knows the process to stop.
+`PostgresCluster` runs the `postgres` server as the `postgres` user (the server refuses
+root) on a data directory of its own, listening on 127.0.0.1 and a port of its own, with
+its Unix socket in a fresh run directory: it never touches the machine's own clusters. The
+server runs in the foreground as a child of the testbed (no pg_ctl daemonizing), so the
+testbed can place it in the db cgroup before it forks its backends (they inherit the group)
+and always knows the process to stop.
 
-Durability is switched off (fsync, synchronous_commit, full_page_writes): the data is
-regenerated at every start and only read during a run.
+The data is made once and reused (`database(sizes)`): the first run generates it into
+`DATA_ROOT/<key>` (the key names the sizes, the data seed and SCHEMA_VERSION), later runs
+start the server on that directory, `prepare` it (vacuum only if anything was written,
+statistics reset, tables and indexes loaded into shared buffers) and stop it again, so a
+run's set-up and tear-down take seconds. The browsing mix is read-only, so the data a run
+sees is the data the first run made. A lock file keeps two runs off one directory.
 
-`generate(conn, sizes, seed)` creates the auction schema of RUBiS's browsing pages (users,
-items, bids, buy_now, comments, categories, regions) and fills it inside the server with
-`generate_series` and a seeded `random()`, in a few seconds.
+Durability is off (fsync, synchronous_commit, full_page_writes): a crash costs at most a
+regeneration.
+
+Data (`generate`, inside the server with `generate_series` and a seeded `random()`): the
+seven tables of RUBiS's schema that its browsing pages read (users, items, bids, buy_now,
+comments, categories, regions), at RUBiS-like volume (Sizes): 100,000 users in 62 regions,
+66,000 items (twice RUBiS's open items, for the paper's share of db work: README.md here)
+spread unevenly over 20 categories, up to 20 bids per item, up to 10 comments per user;
+the indexes are RUBiS's (items by category and by seller,
+users by region, bids by item and user, comments by both users): a category search reads
+and sorts every item of the category, a region search also joins their sellers.
 """
 
 from __future__ import annotations
 
 import contextlib
+import fcntl
 import glob
+import hashlib
+import json
 import os
 import pwd
 import shutil
@@ -27,12 +42,18 @@ import socket
 import subprocess
 import tempfile
 import time
-from collections.abc import Callable
-from dataclasses import dataclass
+from collections.abc import Callable, Iterator
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 PG_USER = "postgres"
 PG_PROGRAMS = ("initdb", "postgres")
+# Where the generated clusters live between runs (VIRESAD_TESTBED_DATA overrides it).
+DATA_ROOT = Path(os.environ.get("VIRESAD_TESTBED_DATA", "/var/tmp/viresad-testbed"))
+SCHEMA_VERSION = 2  # bump when SCHEMA, INDEXES or generate change: a new key, a new cluster
+DATA_SEED = 1  # one database for every run seed: the seeds vary the clients, not the data
+READY = "viresad-data.json"  # written once generation is complete
+LOCK_TIMEOUT_S = 600.0
 
 
 def find_pg_bin() -> Path | None:
@@ -63,16 +84,26 @@ def free_port() -> int:
 
 @dataclass(frozen=True)
 class Sizes:
-    """Row counts of the generated database (RUBiS's default is far larger: 1M users)."""
+    """Row counts of the generated database (RUBiS's generator: 1M users, ~33,000 open
+    items over 20 categories, up to 20 bids per item, 62 regions). The items are doubled so
+    that the db tier does the paper's share of the work (1.44 ms of CPU per request against
+    0.66 ms with 33,000: viresad/lab/testbed/README.md); the users are fewer, which only
+    one index lookup per user page sees."""
 
-    users: int = 20_000
-    items: int = 10_000
-    bids_per_item: int = 10
-    comments: int = 20_000
-    buy_now: int = 2_000
+    users: int = 100_000
+    items: int = 66_000
+    max_bids_per_item: int = 20  # uniform 0..max per item, ~10 on average
+    max_comments_per_user: int = 10  # uniform 0..max per user, as comments received
+    buy_now_share: float = 0.1  # items with a buy-now price (RUBiS: 10 %)
     categories: int = 20
     regions: int = 62
-    page_size: int = 25  # items per search result page (as the app renders them)
+    category_skew: float = 1.5  # category = 1 + floor(n * U^skew): category 1 the largest
+
+    @property
+    def key(self) -> str:
+        """The name of this database's directory under DATA_ROOT."""
+        text = json.dumps({**asdict(self), "seed": DATA_SEED, "v": SCHEMA_VERSION}, sort_keys=True)
+        return f"rubis-{hashlib.sha256(text.encode()).hexdigest()[:12]}"
 
 
 CATEGORY_NAMES = (
@@ -98,12 +129,30 @@ CATEGORY_NAMES = (
     "Toys",
 )
 
+SERVER_SETTINGS = {
+    "listen_addresses": "127.0.0.1",
+    "fsync": "off",
+    "synchronous_commit": "off",
+    "full_page_writes": "off",
+    "max_connections": "40",
+    "shared_buffers": "256MB",  # the whole database fits: runs read no disk
+    "jit": "off",  # compiled plans would make a query's cost depend on its history
+    "logging_collector": "off",
+    "autovacuum": "off",  # read-only runs; prepare() vacuums when something was written
+}
+
 
 class PostgresCluster:
-    """A private cluster: `init()`, `start(preexec)`, `connect()`, `stop()`, `cleanup()`."""
+    """A private server on `data` (a cluster directory): `init()` (a new one), `start()`,
+    `connect()`, `stop()`, `cleanup()` (removes the run directory, and `data` too when the
+    cluster was `ephemeral`)."""
 
     def __init__(
-        self, bin_dir: Path | None = None, port: int | None = None, base_dir: str | None = None
+        self,
+        data: Path | None = None,
+        bin_dir: Path | None = None,
+        port: int | None = None,
+        base_dir: str | None = None,
     ) -> None:
         found = bin_dir or find_pg_bin()
         if found is None:
@@ -111,7 +160,8 @@ class PostgresCluster:
         self.bin_dir = Path(found)
         self.port = port or free_port()
         self.base = Path(tempfile.mkdtemp(prefix="viresad-testbed-pg-", dir=base_dir))
-        self.data = self.base / "data"
+        self.ephemeral = data is None
+        self.data = self.base / "data" if data is None else Path(data)
         self.log_path = self.base / "server.log"
         self.proc: subprocess.Popen[bytes] | None = None
         pw = pwd.getpwnam(PG_USER)
@@ -136,6 +186,9 @@ class PostgresCluster:
         return setup
 
     def init(self) -> None:
+        self.data.mkdir(parents=True, exist_ok=True)  # initdb takes an empty directory
+        os.chown(self.data, self.uid, self.gid)
+        os.chmod(self.data, 0o700)
         cmd = [
             str(self.bin_dir / "initdb"),
             "-D",
@@ -157,29 +210,10 @@ class PostgresCluster:
     def start(self, preexec: Callable[[], None] | None = None, timeout_s: float = 30.0) -> int:
         """Start the server in the foreground (its own session); `preexec` runs in the child
         as root before it becomes postgres (the testbed moves it into the db cgroup)."""
-        cmd = [
-            str(self.bin_dir / "postgres"),
-            "-D",
-            str(self.data),
-            "-p",
-            str(self.port),
-            "-k",
-            str(self.base),
-            "-c",
-            "listen_addresses=127.0.0.1",
-            "-c",
-            "fsync=off",
-            "-c",
-            "synchronous_commit=off",
-            "-c",
-            "full_page_writes=off",
-            "-c",
-            "max_connections=40",
-            "-c",
-            "shared_buffers=64MB",
-            "-c",
-            "logging_collector=off",
-        ]
+        cmd = [str(self.bin_dir / "postgres"), "-D", str(self.data), "-p", str(self.port)]
+        cmd += ["-k", str(self.base)]
+        for name, value in SERVER_SETTINGS.items():
+            cmd += ["-c", f"{name}={value}"]
         log = open(self.log_path, "ab")  # noqa: SIM115 - handed to the child
         try:
             self.proc = subprocess.Popen(
@@ -242,6 +276,7 @@ class PostgresCluster:
         shutil.rmtree(self.base, ignore_errors=True)
 
 
+# RUBiS's schema (rubis.sql) for the tables its browsing pages read, its column names.
 SCHEMA = """
 CREATE TABLE categories (id int PRIMARY KEY, name text NOT NULL);
 CREATE TABLE regions (id int PRIMARY KEY, name text NOT NULL);
@@ -266,28 +301,38 @@ CREATE TABLE comments (
   comment text);
 """
 
+# RUBiS's indexes (rubis.sql): category alone, not (category, end_date), so a search sorts.
 INDEXES = """
-CREATE INDEX items_category ON items (category, end_date);
+CREATE INDEX items_category ON items (category);
 CREATE INDEX items_seller ON items (seller);
 CREATE INDEX users_region ON users (region);
+CREATE INDEX users_auth ON users (nickname, password);
 CREATE INDEX bids_item ON bids (item_id);
 CREATE INDEX bids_user ON bids (user_id);
+CREATE INDEX comments_from ON comments (from_user_id);
 CREATE INDEX comments_to ON comments (to_user_id);
+CREATE INDEX comments_item ON comments (item_id);
 CREATE INDEX buy_now_buyer ON buy_now (buyer_id);
+CREATE INDEX buy_now_item ON buy_now (item_id);
 ANALYZE;
 """
 
+TABLES = ("categories", "regions", "users", "items", "bids", "buy_now", "comments")
 
-def generate(conn, sizes: Sizes = Sizes(), seed: int = 1) -> dict[str, int]:
-    """Create and fill the schema (deterministic for a seed); returns the id ranges the
-    client draws from: {"users", "items", "categories", "regions"} (ids are 1..n)."""
+
+def generate(conn, sizes: Sizes = Sizes(), seed: int = DATA_SEED) -> dict[str, int]:
+    """Create and fill the schema (deterministic for a seed, up to the clock: the dates are
+    relative to the generation time, which `auction_now()` returns ever after, so a reused
+    database's open auctions stay open); returns `ids(sizes)`."""
     u, n, c, r = sizes.users, sizes.items, sizes.categories, sizes.regions
-    nb = n * sizes.bids_per_item
-    # setseed takes [-1, 1]; one session, statements in a fixed order: same data per seed
     stmts = [
         "DROP SCHEMA public CASCADE",
         "CREATE SCHEMA public",
         *[s for s in SCHEMA.split(";") if s.strip()],
+        # RUBiS's pages compare with NOW(); this database's now is the moment it was made
+        "CREATE FUNCTION auction_now() RETURNS timestamp LANGUAGE sql IMMUTABLE AS "
+        f"$$ SELECT timestamp '{time.strftime('%Y-%m-%d %H:%M:%S', time.gmtime())}' $$",
+        # setseed takes [-1, 1]; one session, statements in a fixed order: same data per seed
         f"SELECT setseed({((seed * 7919) % 20000) / 10000.0 - 1.0})",
         f"INSERT INTO categories SELECT g, (ARRAY{list(CATEGORY_NAMES)!r})[1 + (g - 1) % "
         f"{len(CATEGORY_NAMES)}] || CASE WHEN g > {len(CATEGORY_NAMES)} THEN ' ' || g ELSE '' "
@@ -295,34 +340,143 @@ def generate(conn, sizes: Sizes = Sizes(), seed: int = 1) -> dict[str, int]:
         f"INSERT INTO regions SELECT g, 'Region ' || g FROM generate_series(1, {r}) g",
         f"""INSERT INTO users SELECT g, 'Great' || g, 'User' || g, 'user' || g,
             'password' || g, 'user' || g || '@example.org', (random() * 10)::int - 2,
-            round((random() * 1000)::numeric, 2), now() - random() * interval '700 days',
-            1 + (random() * ({r} - 1))::int FROM generate_series(1, {u}) g""",
+            round((random() * 1000)::numeric, 2), auction_now() - random() * interval
+            '700 days', 1 + floor(random() * {r})::int FROM generate_series(1, {u}) g""",
         f"""INSERT INTO items SELECT g, 'Item ' || g || ' ' || substr(md5(g::text), 1, 8),
             repeat('This is a very nice item number ' || g || '. ', 3 + (random() * 6)::int),
-            p, 1 + (random() * 5)::int, p * 1.2, CASE WHEN random() < 0.1 THEN p * 2 END,
-            0, 0, now() - random() * interval '7 days', now() + (1 + random() * 30) * interval
-            '1 day', 1 + (random() * ({u} - 1))::int, 1 + (random() * ({c} - 1))::int
-            FROM (SELECT g, round((1 + random() * 200)::numeric, 2) AS p
+            p, 1 + (random() * 5)::int, p * 1.2,
+            CASE WHEN random() < {sizes.buy_now_share} THEN p * 2 END, 0, NULL, s0,
+            s0 + (1 + floor(random() * 7)) * interval '1 day',
+            1 + floor(random() * {u})::int,
+            1 + floor(power(random(), {sizes.category_skew}) * {c})::int
+            FROM (SELECT g, round((1 + random() * 200)::numeric, 2) AS p,
+                         auction_now() - random() * interval '6 days' AS s0
                   FROM generate_series(1, {n}) g) s""",
-        f"""INSERT INTO bids SELECT g, 1 + (random() * ({u} - 1))::int,
-            1 + (random() * ({n} - 1))::int, 1, b, b * 1.1,
-            now() - random() * interval '7 days'
-            FROM (SELECT g, round((1 + random() * 300)::numeric, 2) AS b
-                  FROM generate_series(1, {nb}) g) s""",
-        f"""INSERT INTO comments SELECT g, 1 + (random() * ({u} - 1))::int,
-            1 + (random() * ({u} - 1))::int, 1 + (random() * ({n} - 1))::int,
-            (random() * 10)::int - 5, now() - random() * interval '700 days',
-            'Comment ' || g || ': ' || repeat('a fine trader ', 1 + (random() * 8)::int)
-            FROM generate_series(1, {sizes.comments}) g""",
-        f"""INSERT INTO buy_now SELECT g, 1 + (random() * ({u} - 1))::int,
-            1 + (random() * ({n} - 1))::int, 1, now() - random() * interval '30 days'
-            FROM generate_series(1, {sizes.buy_now}) g""",
+        f"""INSERT INTO bids SELECT row_number() OVER (), 1 + floor(random() * {u})::int,
+            i.id, 1, b, b * 1.1, i.start_date + random() * (auction_now() - i.start_date)
+            FROM (SELECT id, start_date, initial_price,
+                         floor(random() * {sizes.max_bids_per_item + 1})::int AS k
+                  FROM items) i,
+            LATERAL (SELECT round((i.initial_price * (1 + random() * 0.5 * j))::numeric, 2)
+                     AS b FROM generate_series(1, i.k) j) s""",
+        f"""INSERT INTO comments SELECT row_number() OVER (), 1 + floor(random() * {u})::int,
+            t.id, 1 + floor(random() * {n})::int, (random() * 10)::int - 5,
+            auction_now() - random() * interval '700 days',
+            'Comment about ' || t.id || ': ' || repeat('a fine trader ', 1 + (random() * 8)::int)
+            FROM (SELECT id, floor(random() * {sizes.max_comments_per_user + 1})::int AS k
+                  FROM users) t, LATERAL generate_series(1, t.k) j""",
+        f"""INSERT INTO buy_now SELECT row_number() OVER (), 1 + floor(random() * {u})::int,
+            id, 1, start_date + random() * (auction_now() - start_date)
+            FROM items WHERE buy_now IS NOT NULL AND random() < 0.5""",
         """UPDATE items SET nb_of_bids = s.cnt, max_bid = s.mx FROM
             (SELECT item_id, count(*) AS cnt, max(bid) AS mx FROM bids GROUP BY item_id) s
             WHERE items.id = s.item_id""",
         *[s for s in INDEXES.split(";") if s.strip()],
+        "VACUUM (FREEZE, ANALYZE)",
     ]
     with conn.cursor() as cur:
         for s in stmts:
             cur.execute(s)
-    return {"users": u, "items": n, "categories": c, "regions": r}
+    return ids(sizes)
+
+
+def ids(sizes: Sizes) -> dict[str, int]:
+    """The id ranges the client draws from (ids are 1..n)."""
+    return {
+        "users": sizes.users,
+        "items": sizes.items,
+        "categories": sizes.categories,
+        "regions": sizes.regions,
+    }
+
+
+def prepare(conn) -> dict[str, float]:
+    """A reused database's reset before a run: vacuum if a run wrote anything (the
+    browsing mix does not), statistics reset, every table and index read into shared
+    buffers (pg_prewarm where the server has it) so each run starts equally warm.
+    Returns {"dead_tuples", "size_mb", "prewarm_blocks"}."""
+    with conn.cursor() as cur:
+        cur.execute("SELECT coalesce(sum(n_dead_tup), 0) FROM pg_stat_user_tables")
+        dead = float(cur.fetchone()[0])
+        if dead > 0:
+            cur.execute("VACUUM ANALYZE")
+        cur.execute("SELECT pg_stat_reset()")
+        cur.execute("SELECT pg_database_size(current_database()) / 1048576.0")
+        size_mb = float(cur.fetchone()[0])
+        blocks = 0.0
+        try:
+            cur.execute("CREATE EXTENSION IF NOT EXISTS pg_prewarm")
+            cur.execute(
+                "SELECT coalesce(sum(pg_prewarm(c.oid)), 0) FROM pg_class c JOIN pg_namespace n"
+                " ON n.oid = c.relnamespace WHERE n.nspname = 'public' AND c.relkind IN ('r', 'i')"
+            )
+            blocks = float(cur.fetchone()[0])
+        except Exception:  # no pg_prewarm: a sequential read leaves the OS cache warm
+            for table in TABLES:
+                cur.execute(f"SELECT count(*) FROM {table}")
+    return {"dead_tuples": dead, "size_mb": size_mb, "prewarm_blocks": blocks}
+
+
+@contextlib.contextmanager
+def _locked(path: Path, timeout_s: float) -> Iterator[None]:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "a+") as fh:
+        deadline = time.monotonic() + timeout_s
+        while True:
+            try:
+                fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                break
+            except BlockingIOError:
+                if time.monotonic() > deadline:
+                    raise RuntimeError(f"{path} stays locked (another testbed run?)") from None
+                time.sleep(0.5)
+        try:
+            yield
+        finally:
+            fcntl.flock(fh, fcntl.LOCK_UN)
+
+
+def ready(data: Path, sizes: Sizes) -> bool:
+    """True when `data` holds a complete database of these sizes."""
+    try:
+        meta = json.loads((data / READY).read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return False
+    return meta.get("key") == sizes.key and (data / "PG_VERSION").exists()
+
+
+@contextlib.contextmanager
+def database(
+    sizes: Sizes = Sizes(),
+    root: Path = DATA_ROOT,
+    log: Callable[[str], None] | None = None,
+    lock_timeout_s: float = LOCK_TIMEOUT_S,
+) -> Iterator[Path]:
+    """The cluster directory of `sizes`' database, generated on first use (into a
+    temporary sibling, renamed once complete: an interrupted generation leaves no
+    half-made database); held under an exclusive lock for the caller's run."""
+    say = log or (lambda _m: None)
+    data = root / sizes.key
+    with _locked(root / f"{sizes.key}.lock", lock_timeout_s):
+        if not ready(data, sizes):
+            shutil.rmtree(data, ignore_errors=True)
+            t0 = time.monotonic()
+            say(f"generating the database {data} (once)")
+            partial = root / f"{sizes.key}.partial"
+            shutil.rmtree(partial, ignore_errors=True)
+            cluster = PostgresCluster(data=partial)
+            try:
+                cluster.init()
+                cluster.start()
+                with cluster.connect() as conn:
+                    generate(conn, sizes)
+                cluster.stop()
+                meta = {"key": sizes.key, "sizes": asdict(sizes), "seed": DATA_SEED}
+                (partial / READY).write_text(json.dumps(meta) + "\n", encoding="utf-8")
+                os.chown(partial / READY, cluster.uid, cluster.gid)
+                partial.rename(data)
+            finally:
+                cluster.cleanup()
+                shutil.rmtree(partial, ignore_errors=True)
+            say(f"database generated in {time.monotonic() - t0:.1f} s")
+        yield data
