@@ -1,0 +1,224 @@
+"""The testbed campaign's pure parts (viresad/lab/testbed/campaign.py, quiet.py): the plan,
+resume, the quiet check's parsing and verdict, the aggregation and the seed-spread marks.
+No testbed run: the runs' JSON files are written here as a finished run leaves them."""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import asdict
+from pathlib import Path
+
+import pytest
+
+from viresad.lab.results import Summary
+from viresad.lab.testbed import campaign, quiet
+from viresad.lab.testbed.campaign import Run
+
+
+def summary(ctl: str, slo: float, web_alloc: float = 70.0, mrt: float = 0.2) -> Summary:
+    return Summary(
+        controller=ctl,
+        completed_requests=30000.0,
+        usage_pct={"web": 55.0, "db": 15.0},
+        allocation_pct={"web": web_alloc, "db": 25.0},
+        mean_mrt_s=mrt,
+        slo_obedience=slo,
+        slo_windows=slo,
+    )
+
+
+def finish(out: Path, run: Run, s: Summary, duration_s: float = 250.0, **record: object) -> Path:
+    """The JSON a finished run leaves (write_outputs' list, then its `run` record)."""
+    path = run.json_path(out)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    rec = {**asdict(run), "duration_s": duration_s, "started": "t", **record}
+    path.write_text(json.dumps([{**asdict(s), "run": rec}]), encoding="utf-8")
+    return path
+
+
+# ------------------------------------------------------------------ plan
+
+
+def test_plan_has_every_cell_of_the_issue():
+    runs = campaign.plan(seeds=3, mimo_seeds=2)
+    siso = [r for r in runs if r.mode == "siso"]
+    mimo = [r for r in runs if r.mode == "mimo"]
+    assert len(siso) == 2 * 8 * 3 and len(mimo) == 2 * 3 * 2
+    cells = {(r.controller, r.equations) for r in siso}
+    assert cells == set(campaign.SISO_CELLS)
+    assert {("hinf", "printed"), ("hinf", "code"), ("mcckf", "printed"), ("mcckf", "code")} <= cells
+    assert {r.workload for r in runs} == {"wl1", "wl2"}
+    # MIMO: code equations, except mcckf, which has no MIMO code form
+    assert {(r.controller, r.equations) for r in mimo} == {
+        ("kalman", "code"),
+        ("hinf", "code"),
+        ("mcckf", "printed"),
+    }
+    assert len({(r.folder, r.stem) for r in runs}) == len(runs)
+
+
+def test_plan_goes_seed_by_seed():
+    runs = campaign.plan(seeds=3, mimo_seeds=2)
+    seeds = [r.seed for r in runs]
+    assert seeds == sorted(seeds)
+    assert [r.seed for r in runs if r.mode == "mimo"][-1] == 2
+
+
+def test_code_equations_are_the_reproductions():
+    run = Run("siso", "wl1", "code", "hinf", 1)
+    p = run.params()
+    assert (p.equations, p.process_noise, p.w0, p.guard) == ("code", "fixed", 2.56, "off")
+    assert Run("siso", "wl1", "printed", "hinf", 1).params().equations == "printed"
+
+
+def test_estimate_and_dry_run(tmp_path, capsys):
+    assert campaign.estimate_s(60, 250.0, 15.0) == 60 * 265.0
+    assert campaign.hms(3725) == "1h02m05s"
+    first = campaign.plan()[0]
+    finish(tmp_path, first, summary("kalman", 0.9))
+    assert campaign.main(["--dry-run", "--out", str(tmp_path)]) == 0
+    text = capsys.readouterr().out
+    assert f"done  {first.folder}/{first.stem}" in text
+    assert "60 runs planned, 59 to run" in text
+    assert campaign.hms(campaign.estimate_s(59, 250.0)) in text
+
+
+# ------------------------------------------------------------------ resume
+
+
+def test_finished_runs_are_skipped_and_the_rest_pending(tmp_path):
+    runs = campaign.plan(seeds=1, mimo_seeds=0)
+    done, smoke, interrupted, broken = runs[:4]
+    finish(tmp_path, done, summary("a", 0.9))
+    finish(tmp_path, smoke, summary("b", 0.9), duration_s=60.0)
+    # write_outputs wrote the JSON but the run record never came: the run is pending
+    p = interrupted.json_path(tmp_path)
+    p.write_text(json.dumps([asdict(summary("c", 0.9))]), encoding="utf-8")
+    broken.json_path(tmp_path).write_text("[{", encoding="utf-8")
+    todo = campaign.pending(runs, tmp_path, 250.0)
+    assert done not in todo
+    assert smoke in todo and interrupted in todo and broken in todo
+    assert len(todo) == len(runs) - 1
+    # a smoke campaign at 60 s skips its own run
+    assert smoke not in campaign.pending(runs, tmp_path, 60.0)
+
+
+def test_max_runs_and_skip_count(tmp_path, capsys, monkeypatch):
+    executed: list[Run] = []
+
+    def fake_execute(run, out, duration_s, q, cpu_shares=None, calibration=None):
+        finish(out, run, summary(run.controller, 0.9), duration_s=duration_s)
+        executed.append(run)
+        return summary(run.controller, 0.9)
+
+    quiet_now = quiet.Quiet((0.1, 0.1, 0.1), 0.0, {0: 1.0, 1: 1.0}, (), (), 3.0)
+    monkeypatch.setattr(campaign, "execute", fake_execute)
+    monkeypatch.setattr(campaign, "wait_quiet", lambda wait_s, say: quiet_now)
+    monkeypatch.setattr("viresad.lab.testbed.run.testbed_unavailable_reason", lambda: None)
+    args = ["--out", str(tmp_path), "--duration-s", "60", "--max-runs", "2"]
+    args += ["--calibration", str(tmp_path / "none.csv")]
+    assert campaign.main(args) == 0
+    assert len(executed) == 2
+    out = capsys.readouterr().out
+    assert "[2/2] wl1 siso hinf seed 1" in out and "ETA" in out
+    assert campaign.main(args) == 0  # the second invocation skips those two
+    assert executed[2:] == campaign.plan()[2:4]
+    assert "(2 done before, skipped)" in capsys.readouterr().out
+
+
+# ------------------------------------------------------------------ the quiet check
+
+PROC_STAT = (
+    "cpu  400 0 200 1000 0 0 0 0 0 0\n"
+    "cpu0 300 0 100 400 50 0 0 0 0 0\n"
+    "cpu1 100 0 100 600 0 0 0 0 0 0\n"
+    "intr 1 2 3\n"
+)
+
+
+def test_quiet_parsing():
+    assert quiet.parse_loadavg("0.52 0.31 0.10 3/412 9999\n") == ((0.52, 0.31, 0.1), 3)
+    assert quiet.parse_cpu_times(PROC_STAT) == {0: (400, 850), 1: (200, 800)}
+    fields = " ".join(["S", *[str(i) for i in range(4, 53)]])  # field n holds n
+    name, ticks, cpu = quiet.parse_proc_stat(f"1234 (my (odd) prog) {fields}")
+    assert (name, ticks, cpu) == ("my (odd) prog", 14 + 15, 39)
+
+
+def test_quiet_verdict():
+    limits = quiet.Limits(cpu_busy_pct=10.0, process_pct=5.0, running=0.5)
+    assert quiet.judge((2.5, 1.0, 0.5), 0.1, {0: 3.0, 1: 8.0}, (), limits) == ()
+    busy = (quiet.Busy(42, "qemu", 97.0, 0), quiet.Busy(43, "bench", 20.0, 1))
+    warnings = quiet.judge((3.0, 2.0, 1.0), 1.8, {0: 99.0, 1: 30.0}, busy, limits)
+    text = "; ".join(warnings)
+    assert "1.8 other runnable tasks" in text
+    assert "CPU 0 (the tiers' CPU) 99 % busy" in text and "CPU 1 (the clients' CPU)" in text
+    assert "process 42 (qemu) at 97 % on the tiers' CPU" in text
+    assert "process 43 (bench) at 20 % on CPU 1" in text
+    q = quiet.Quiet((3.0, 2.0, 1.0), 1.8, {0: 99.0}, busy, warnings, 3.0)
+    rec = q.record()
+    assert rec["quiet"] is False and rec["cpu_busy_pct"] == {"0": 99.0}
+    assert json.loads(json.dumps(rec))["busy"][0]["pid"] == 42
+
+
+# ------------------------------------------------------------------ aggregation
+
+
+def test_beyond_spread():
+    assert campaign.beyond_spread([0.90, 0.92, 0.91], [0.80, 0.85, 0.89])
+    assert not campaign.beyond_spread([0.90, 0.92, 0.91], [0.85, 0.90, 0.88])  # touch at 0.90
+    assert not campaign.beyond_spread([0.9], [0.1, 0.2])  # one seed has no spread
+    assert campaign.beyond_spread([0.9, math.nan, 0.95], [0.1, 0.2])
+
+
+def test_report_aggregates_and_marks_the_spread(tmp_path):
+    runs = campaign.plan(seeds=3, mimo_seeds=0)
+    wanted = {("kalman", "printed"): 0.90, ("hinf", "code"): 0.50, ("last", "printed"): 0.895}
+    for run in runs:
+        slo = wanted.get((run.controller, run.equations))
+        if run.workload == "wl1" and slo is not None:
+            finish(
+                tmp_path,
+                run,
+                summary(run.controller, slo + 0.01 * run.seed, web_alloc=70.0 + run.seed),
+                quiet={"quiet": run.seed != 2, "warnings": ["CPU 0 (the tiers' CPU) 90 % busy"]},
+            )
+    cells, records = campaign.collect(runs, tmp_path, 250.0)
+    assert len(records) == 9 and len(cells) == 3
+    kalman = cells[Run("siso", "wl1", "printed", "kalman", 1).cell]
+    assert sorted(s.slo_obedience for s in kalman) == pytest.approx([0.91, 0.92, 0.93])
+    text = campaign.report(runs, tmp_path, 250.0)
+    assert "9 of 48 planned runs done" in text
+    assert "| kalman | printed | 30000 ± 0 | 55.0 ± 0.0 | 72.0 ± 0.8 |" in text
+    assert "| *paper: kalman* |" in text
+    slo_line = next(ln for ln in text.splitlines() if ln.startswith("| SLO obedience |"))
+    # kalman (0.91-0.93) and last (0.905-0.925) overlap; hinf (0.51-0.53) is below both
+    assert "kalman > hinf (code)" in slo_line and "last > hinf (code)" in slo_line
+    assert "kalman > last" not in slo_line and "last > kalman" not in slo_line
+    assert slo_line.endswith("| 1 |")
+    alloc_line = next(ln for ln in text.splitlines() if ln.startswith("| web alloc % |"))
+    assert alloc_line == "| web alloc % | - | 3 |"  # every controller at 71-73
+    assert "Runs started on a busy machine: 3 of 9." in text
+    assert "- wl1 siso kalman seed 2: CPU 0 (the tiers' CPU) 90 % busy" in text
+
+
+def test_report_step_writes_the_markdown(tmp_path, capsys):
+    run = campaign.plan()[0]
+    finish(tmp_path, run, summary("kalman", 0.9), quiet={"quiet": True, "warnings": []})
+    assert campaign.main(["--report", "--out", str(tmp_path)]) == 0
+    text = (tmp_path / "report.md").read_text(encoding="utf-8")
+    assert text.startswith("# Testbed campaign report")
+    assert "1 of 60 planned runs done" in text
+    assert "Runs started on a busy machine: 0 of 1." in text
+
+
+def test_calibration_warning(tmp_path):
+    path = tmp_path / "knee.csv"
+    assert "no calibration sweep" in campaign.calibration_warning(path, 1000)
+    head = "clients,mrt_s,cpu_shares,quiet\n"
+    path.write_text(head + "600,0.02,,True\n800,0.6,,True\n", encoding="utf-8")
+    assert campaign.calibration_warning(path, 750) is None
+    path.write_text(head + "600,0.02,16384,True\n800,0.6,16384,False\n", encoding="utf-8")
+    text = campaign.calibration_warning(path, 750)
+    assert "1 of 2 points on a busy machine, cpu.shares 16384" in text
+    assert "KNEE_CLIENTS = 750" in text

@@ -1,0 +1,497 @@
+"""The testbed campaign (issue 15): the paper's tables on real caps, with seeds, unattended.
+
+    sudo .venv/bin/python -m viresad.lab.testbed.campaign [--out docs/testbed/campaign]
+        [--seeds 3] [--mimo-seeds 2] [--wait-quiet-s 60] [--cpu-shares N]
+        [--dry-run] [--report] [--max-runs N] [--duration-s 250]
+
+The plan (`plan`): WL1 and WL2; SISO: kalman, hinf and mcckf with the printed and with the
+code equations (viresad.lab.reproduction.EQUATIONS: kalman's printed only, its code form
+differing only by the fixed process noise), last, adaptive and static, `--seeds` seeds each;
+MIMO (web and db as one group): kalman, hinf and mcckf with the code equations,
+`--mimo-seeds` seeds (mcckf has no MIMO code form, params.NO_MIMO_CODE_FORM: printed).
+Runs go seed by seed, so an interrupted campaign has every controller at the seeds it
+finished.
+
+Each run is `run.run_testbed` for `--duration-s` (the paper's 250 s; shorter only for a
+smoke test) and writes OUT/WL-MODE/CONTROLLER-EQUATIONS-seedN.{csv,json,png} through
+viresad.lab.results.write_outputs; the JSON's summary then gets a `run` record (the plan
+entry, duration, set-up and tear-down times, failed requests, the quiet check, the commit,
+the calibration constants). A run whose JSON has that record for the same duration is done:
+a second invocation skips it (resume after an interruption). Before each run the machine is
+checked (viresad.lab.testbed.quiet), for up to `--wait-quiet-s`; a run started on a busy
+machine logs the warnings and keeps them in its JSON. The knee sweep the client scale comes
+from (`--calibration`) is checked the same way: a sweep made on a busy machine or with
+raised cpu.shares is warned about at the start and noted in every run's record.
+
+`--report` aggregates what exists into OUT/report.md: the paper's layout
+(viresad.lab.reproduction.markdown_tables: SISO and MIMO, per tier usage and allocation,
+CR, avg mRT, SLO obedience request-weighted and per window, mean ± std over the seeds, the
+paper's row under each of its filters), then per table the differences that exceed the seed
+spread (`beyond_spread`: the two controllers' seed ranges do not overlap), and the runs
+made on a busy machine. Fig. 13-style bars per workload: OUT/fig13-WL.png.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import itertools
+import json
+import math
+import os
+import platform
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import asdict, dataclass, fields, replace
+from pathlib import Path
+
+import numpy as np
+
+from viresad.lab.reproduction import EQUATIONS, Cell, markdown_tables, paper_params
+from viresad.lab.results import Summary, plot_summary, write_outputs
+from viresad.params import FilterParams
+
+from . import quiet
+
+WORKLOADS_RUN = ("wl1", "wl2")
+# (controller, equations) of the SISO table; kalman, last, adaptive, static: printed only
+SISO_CELLS = (
+    ("kalman", "printed"),
+    ("hinf", "printed"),
+    ("hinf", "code"),
+    ("mcckf", "printed"),
+    ("mcckf", "code"),
+    ("last", "printed"),
+    ("adaptive", "printed"),
+    ("static", "printed"),
+)
+MIMO_CONTROLLERS = ("kalman", "hinf", "mcckf")
+MIMO_EQUATIONS = "code"
+DEFAULT_DURATION_S = 250.0  # the paper's experiment
+# Per run besides the workload: quiet check ~3 s, set-up ~4-5 s (the database reused),
+# tear-down ~1-2 s, the outputs ~2 s (docs/testbed/README.md, "Campaign").
+RUN_OVERHEAD_S = 15.0
+SPREAD_METRICS = (
+    ("CR", lambda s: s.completed_requests),
+    ("web alloc %", lambda s: s.allocation_pct["web"]),
+    ("db alloc %", lambda s: s.allocation_pct["db"]),
+    ("avg mRT s", lambda s: s.mean_mrt_s),
+    ("SLO obedience", lambda s: s.slo_obedience),
+    ("SLO windows", lambda s: s.slo_windows),
+)
+
+
+@dataclass(frozen=True)
+class Run:
+    mode: str  # siso | mimo
+    workload: str
+    equations: str
+    controller: str
+    seed: int
+
+    @property
+    def cell(self) -> Cell:
+        return Cell(self.mode, self.workload, self.equations, self.controller)
+
+    @property
+    def folder(self) -> str:
+        return f"{self.workload}-{self.mode}"
+
+    @property
+    def stem(self) -> str:
+        return f"{self.controller}-{self.equations}-seed{self.seed}"
+
+    def json_path(self, out: Path) -> Path:
+        return out / self.folder / f"{self.stem}.json"
+
+    def params(self) -> FilterParams:
+        return paper_params(**EQUATIONS[self.equations])
+
+    def label(self) -> str:
+        return (
+            f"{self.workload} {self.mode} {self.controller}"
+            f"{'' if self.equations == 'printed' else ' (code)'} seed {self.seed}"
+        )
+
+
+def mimo_equations(controller: str) -> str:
+    """The code equations, or printed where a group cannot run them (mcckf)."""
+    p = replace(paper_params(**EQUATIONS[MIMO_EQUATIONS]), filter=controller)
+    return "printed" if p.problems(grouped=True) else MIMO_EQUATIONS
+
+
+def plan(seeds: int = 3, mimo_seeds: int = 2) -> list[Run]:
+    """Every run of the campaign, seed by seed (module docstring)."""
+    runs = []
+    for seed in range(1, max(seeds, mimo_seeds) + 1):
+        for wl in WORKLOADS_RUN:
+            if seed <= seeds:
+                runs += [Run("siso", wl, eq, ctl, seed) for ctl, eq in SISO_CELLS]
+            if seed <= mimo_seeds:
+                runs += [
+                    Run("mimo", wl, mimo_equations(ctl), ctl, seed) for ctl in MIMO_CONTROLLERS
+                ]
+    return runs
+
+
+def calibration_warning(path: Path, knee_clients: float) -> str | None:
+    """Why the declared knee may not hold for a campaign on this machine: the sweep's CSV
+    (benchmarks/testbed_knee.py) missing, made on a busy machine or with raised
+    cpu.shares; None when every point was quiet."""
+    try:
+        with open(path, newline="", encoding="utf-8") as fh:
+            points = list(csv.DictReader(fh))
+    except OSError:
+        return f"no calibration sweep at {path}: run benchmarks/testbed_knee.py first"
+    busy = sum(1 for p in points if p.get("quiet") != "True")
+    shares = sorted({p.get("cpu_shares") or "" for p in points} - {""})
+    if not busy and not shares:
+        return None
+    return (
+        f"KNEE_CLIENTS = {knee_clients:g} comes from a sweep ({path}) with {busy} of "
+        f"{len(points)} points on a busy machine"
+        + (f", cpu.shares {', '.join(shares)}" if shares else "")
+        + ": re-run benchmarks/testbed_knee.py on the quiet machine and set KNEE_CLIENTS "
+        "(viresad/lab/testbed/run.py) before the campaign"
+    )
+
+
+def run_record(path: Path) -> dict[str, object] | None:
+    """The `run` record of a finished run's JSON, None if there is none (no file, an
+    unreadable or interrupted one)."""
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+        record = data[0]["run"]
+    except (OSError, ValueError, KeyError, IndexError, TypeError):
+        return None
+    return record if isinstance(record, dict) else None
+
+
+def is_done(run: Run, out: Path, duration_s: float) -> bool:
+    """Finished before at this duration (a smoke run's shorter one does not count)."""
+    record = run_record(run.json_path(out))
+    return record is not None and record.get("duration_s") == duration_s
+
+
+def pending(runs: Iterable[Run], out: Path, duration_s: float) -> list[Run]:
+    return [r for r in runs if not is_done(r, out, duration_s)]
+
+
+def estimate_s(n_runs: int, duration_s: float, overhead_s: float = RUN_OVERHEAD_S) -> float:
+    return n_runs * (duration_s + overhead_s)
+
+
+def hms(seconds: float) -> str:
+    if not math.isfinite(seconds):
+        return "?"
+    s = round(seconds)
+    return f"{s // 3600}h{s % 3600 // 60:02d}m{s % 60:02d}s"
+
+
+def progress_line(
+    k: int, total: int, run: Run, summary: Summary, elapsed_s: float, eta_s: float
+) -> str:
+    return (
+        f"[{k}/{total}] {run.label()}: SLO {summary.slo_obedience:.2f}, "
+        f"mRT {summary.mean_mrt_s:.3f} s, web {summary.usage_pct['web']:.1f}/"
+        f"{summary.allocation_pct['web']:.1f} %, db {summary.usage_pct['db']:.1f}/"
+        f"{summary.allocation_pct['db']:.1f} %; elapsed {hms(elapsed_s)}, ETA {hms(eta_s)}"
+    )
+
+
+# ------------------------------------------------------------------------ aggregation
+
+
+def load_summary(path: Path) -> Summary | None:
+    """A run's Summary from its JSON (the fields Summary has; None if unreadable)."""
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))[0]
+    except (OSError, ValueError, KeyError, IndexError):
+        return None
+    names = {f.name for f in fields(Summary)}
+    return Summary(**{k: v for k, v in data.items() if k in names})
+
+
+def collect(
+    runs: Iterable[Run], out: Path, duration_s: float
+) -> tuple[dict[Cell, list[Summary]], list[tuple[Run, dict[str, object]]]]:
+    """The finished runs' summaries per table cell, and the (run, record) of each."""
+    cells: dict[Cell, list[Summary]] = {}
+    records = []
+    for run in runs:
+        if not is_done(run, out, duration_s):
+            continue
+        summary = load_summary(run.json_path(out))
+        record = run_record(run.json_path(out))
+        if summary is None or record is None:
+            continue
+        cells.setdefault(run.cell, []).append(summary)
+        records.append((run, record))
+    return cells, records
+
+
+def beyond_spread(a: Sequence[float], b: Sequence[float]) -> bool:
+    """The seed ranges [min, max] of a and b do not overlap (each needs two seeds)."""
+    a = [x for x in a if math.isfinite(x)]
+    b = [x for x in b if math.isfinite(x)]
+    if len(a) < 2 or len(b) < 2:
+        return False
+    return min(a) > max(b) or min(b) > max(a)
+
+
+def cell_name(cell: Cell) -> str:
+    return cell.controller + ("" if cell.equations == "printed" else " (code)")
+
+
+def spread_lines(
+    cells: dict[Cell, list[Summary]],
+    metrics: Sequence[tuple[str, Callable[[Summary], float]]] = SPREAD_METRICS,
+) -> list[str]:
+    """Per table (mode, workload) and metric: the pairs of controllers whose difference
+    exceeds the seed spread, written `a > b` (a's mean larger)."""
+    lines = []
+    tables = dict.fromkeys((c.mode, c.workload) for c in cells)
+    for mode, wl in tables:
+        group = [(c, runs) for c, runs in cells.items() if (c.mode, c.workload) == (mode, wl)]
+        lines += [
+            f"**{mode.upper()}, {wl.upper()}**: differences beyond the seed spread "
+            "(the seed ranges do not overlap)",
+            "",
+            "| metric | pairs | within the spread |",
+            "|---|---|---:|",
+        ]
+        for name, get in metrics:
+            beyond, within = [], 0
+            for (ca, ra), (cb, rb) in itertools.combinations(group, 2):
+                va, vb = [get(s) for s in ra], [get(s) for s in rb]
+                if beyond_spread(va, vb):
+                    hi, lo = (ca, cb) if np.mean(va) > np.mean(vb) else (cb, ca)
+                    beyond.append(f"{cell_name(hi)} > {cell_name(lo)}")
+                else:
+                    within += 1
+            lines.append(f"| {name} | {', '.join(beyond) or '-'} | {within} |")
+        lines.append("")
+    return lines
+
+
+def report(runs: Sequence[Run], out: Path, duration_s: float) -> str:
+    """The campaign's report (module docstring) as Markdown; also the Fig. 13 bars."""
+    cells, records = collect(runs, out, duration_s)
+    busy = [(r, rec) for r, rec in records if not (rec.get("quiet") or {}).get("quiet", False)]
+    seeds = sorted({r.seed for r, _ in records})
+    lines = [
+        "# Testbed campaign report",
+        "",
+        f"{len(records)} of {len(runs)} planned runs done ({duration_s:g} s each), "
+        f"seeds {', '.join(map(str, seeds)) or '-'}; made by "
+        "`python -m viresad.lab.testbed.campaign --report`.",
+        "",
+    ]
+    if records:
+        first = records[0][1]
+        lines += [
+            f"Machine: {first.get('machine', '?')}; commit {first.get('commit', '?')}; "
+            f"first run {min(str(rec.get('started')) for _, rec in records)}, "
+            f"last {max(str(rec.get('started')) for _, rec in records)}.",
+            "",
+        ]
+    lines += [markdown_tables(cells), *spread_lines(cells)]
+    lines += [f"Runs started on a busy machine: {len(busy)} of {len(records)}.", ""]
+    for run, rec in busy:
+        warn = "; ".join((rec.get("quiet") or {}).get("warnings", ()))  # type: ignore[union-attr]
+        lines.append(f"- {run.label()}: {warn}")
+    for wl in WORKLOADS_RUN:
+        tables = {
+            mode.upper(): {
+                cell_name(c): s for c, s in cells.items() if (c.mode, c.workload) == (mode, wl)
+            }
+            for mode in ("siso", "mimo")
+        }
+        if any(tables.values()):
+            title = f"{wl.upper()}, testbed, seeds {', '.join(map(str, seeds))}"
+            plot_summary(out / f"fig13-{wl}.png", tables, title)
+    return "\n".join(lines).rstrip() + "\n"
+
+
+# ------------------------------------------------------------------------ running
+
+
+def _commit() -> str:
+    repo = Path(__file__).resolve().parents[3]
+    try:
+        rev = subprocess.run(
+            ["git", "-C", str(repo), "rev-parse", "--short", "HEAD"],
+            capture_output=True,
+            text=True,
+            check=True,
+            timeout=10,
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "-C", str(repo), "status", "--porcelain", "--untracked-files=no", "viresad"],
+            capture_output=True,
+            text=True,
+            check=True,
+            timeout=10,
+        ).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+    return rev + ("+dirty" if dirty else "")
+
+
+def _machine() -> str:
+    model = ""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return f"{platform.node()}, {os.cpu_count()} CPUs {model}, {platform.platform()}"
+
+
+def wait_quiet(wait_s: float, say: Callable[[str], None]) -> quiet.Quiet:
+    """Check until quiet or `wait_s` has passed; the last check."""
+    deadline = time.monotonic() + wait_s
+    while True:
+        q = quiet.check()
+        if q.quiet or time.monotonic() >= deadline:
+            return q
+        say(f"  machine busy ({'; '.join(q.warnings)}); waiting")
+        time.sleep(min(30.0, max(0.0, deadline - time.monotonic())))
+
+
+def execute(
+    run: Run,
+    out: Path,
+    duration_s: float,
+    q: quiet.Quiet,
+    cpu_shares: int | None = None,
+    calibration: str | None = None,
+) -> Summary:
+    """One run: the testbed, its outputs, then its `run` record in the JSON (last, so an
+    interruption before it leaves the run pending)."""
+    from .run import DEFAULT_SCALE, KNEE_CLIENTS, RENDER_CPU_MS, run_testbed
+
+    started = time.strftime("%Y-%m-%dT%H:%M:%S%z")
+    t0 = time.monotonic()
+    res = run_testbed(
+        run.controller,
+        run.workload,
+        run.seed,
+        run.params(),
+        duration_s=duration_s,
+        cpu_shares=cpu_shares,
+        mimo=run.mode == "mimo",
+    )
+    assert res.summary is not None
+    folder = out / run.folder
+    title = f"{run.label()}, the testbed"
+    write_outputs(folder, run.stem, [res.rows], [res.summary], title=title)
+    path = run.json_path(out)
+    data = json.loads(path.read_text(encoding="utf-8"))
+    data[0]["run"] = {
+        **asdict(run),
+        "duration_s": duration_s,
+        "started": started,
+        "wall_s": round(time.monotonic() - t0, 1),
+        "setup_s": round(res.setup_s, 2),
+        "teardown_s": round(res.teardown_s, 2),
+        "failed_requests": res.failed_requests,
+        "pinned": res.pinned,
+        "cpu_shares": cpu_shares,
+        "db_prepare": res.db_prepare,
+        "scale": DEFAULT_SCALE,
+        "knee_clients": KNEE_CLIENTS,
+        "render_cpu_ms": RENDER_CPU_MS,
+        "calibration_warning": calibration,
+        "quiet": q.record(),
+        "commit": _commit(),
+        "machine": _machine(),
+    }
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(data, indent=2) + "\n", encoding="utf-8")
+    tmp.replace(path)
+    return res.summary
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(
+        prog="python -m viresad.lab.testbed.campaign", description=__doc__.split("\n\n")[0]
+    )
+    ap.add_argument("--out", default="docs/testbed/campaign")
+    ap.add_argument("--seeds", type=int, default=3, help="SISO seeds per controller")
+    ap.add_argument("--mimo-seeds", type=int, default=2, help="MIMO seeds per controller")
+    ap.add_argument(
+        "--duration-s",
+        type=float,
+        default=DEFAULT_DURATION_S,
+        help="workload seconds per run (the paper's 250; shorter for a smoke test only)",
+    )
+    ap.add_argument("--wait-quiet-s", type=float, default=60.0, help="wait for a quiet machine")
+    ap.add_argument("--cpu-shares", type=int, default=None, help="the tier groups' cpu.shares")
+    ap.add_argument("--max-runs", type=int, default=None, help="stop after N runs (smoke)")
+    ap.add_argument(
+        "--calibration",
+        default="docs/testbed/calibration/knee.csv",
+        help="the knee sweep's CSV (checked: was it made on a quiet machine?)",
+    )
+    ap.add_argument("--dry-run", action="store_true", help="list the plan and its duration")
+    ap.add_argument("--report", action="store_true", help="aggregate into OUT/report.md")
+    args = ap.parse_args(argv)
+    out = Path(args.out)
+    runs = plan(args.seeds, args.mimo_seeds)
+    todo = pending(runs, out, args.duration_s)
+    if args.max_runs is not None:
+        todo = todo[: args.max_runs]
+
+    def say(msg: str) -> None:
+        print(msg, flush=True)
+
+    from .run import KNEE_CLIENTS
+
+    calibration = calibration_warning(Path(args.calibration), KNEE_CLIENTS)
+    if calibration and not args.report:
+        say(f"warning: {calibration}")
+    if args.dry_run:
+        for run in runs:
+            mark = "todo" if run in todo else "done" if is_done(run, out, args.duration_s) else ""
+            say(f"{mark:>4}  {run.folder}/{run.stem}")
+        say(
+            f"{len(runs)} runs planned, {len(todo)} to run: about "
+            f"{hms(estimate_s(len(todo), args.duration_s))} "
+            f"({args.duration_s:g} s + {RUN_OVERHEAD_S:g} s each)"
+        )
+        return 0
+    if args.report:
+        text = report(runs, out, args.duration_s)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "report.md").write_text(text, encoding="utf-8")
+        say(text)
+        return 0
+    from .run import testbed_unavailable_reason
+
+    reason = testbed_unavailable_reason()
+    if reason:
+        say(f"testbed unavailable: {reason}")
+        return 2
+    skipped = len(runs) - len(pending(runs, out, args.duration_s))
+    say(
+        f"{len(todo)} runs to go ({skipped} done before, skipped): about "
+        f"{hms(estimate_s(len(todo), args.duration_s))}"
+    )
+    t_start = time.monotonic()
+    for k, run in enumerate(todo, 1):
+        q = wait_quiet(args.wait_quiet_s, say)
+        if not q.quiet:
+            say(f"  warning: {run.label()} starts on a busy machine: {'; '.join(q.warnings)}")
+        summary = execute(run, out, args.duration_s, q, args.cpu_shares, calibration)
+        elapsed = time.monotonic() - t_start
+        say(progress_line(k, len(todo), run, summary, elapsed, elapsed / k * (len(todo) - k)))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
