@@ -13,7 +13,14 @@ import math
 import statistics
 from dataclasses import replace
 
-from viresad.filters.adaptive import HINF_V_SHARE, MAD_TO_SIGMA, MIN_ERRORS
+from viresad.filters.adaptive import (
+    CREDIT,
+    DEBT,
+    HINF_V_SHARE,
+    MAD_TO_SIGMA,
+    MIN_ERRORS,
+    MIN_SPREAD_PCT,
+)
 from viresad.params import ADAPTIVE, FilterParams
 
 
@@ -37,7 +44,8 @@ class ScalarFilter:
         self.z: list[float] = []
         self.gain = 0.0
         self.allocation = min(max(self.x_prior / params.c, params.a_min), params.a_max)
-        self.r: list[float | None] = []  # adaptive: r(k), None where no headroom was needed
+        self.e: list[float] = []  # adaptive: e(k) = y(k) - x(k|k-1), newest first
+        self.debt = 0.0  # adaptive: D(k)
         self.c = params.c
         self.saturated = False
 
@@ -48,9 +56,11 @@ class ScalarFilter:
         (x(k+1|k), a(k+1))."""
         p = self.p
         adaptive = p.filter == ADAPTIVE
-        cap = self.allocation if cap is None or not math.isfinite(cap) else cap
+        known = cap is not None and math.isfinite(cap)
+        in_force = self.allocation
+        cap = cap if known else in_force
         sat = adaptive and (
-            y >= (1 - p.saturation_margin) * cap
+            (known and y >= (1 - p.saturation_margin) * cap)
             or (throttled is not None and throttled >= p.throttle_threshold)
         )
         y_demand = y
@@ -101,15 +111,17 @@ class ScalarFilter:
         x = y if sat else self.x_prior + k * (y - self.x_prior)
         if p.clamp_state:
             x = min(max(x, 0.0), p.a_max)
-        # headroom (adaptive step 4), from the prediction made for this interval
+        # headroom (adaptive steps 4-5), from the error of the prediction made for this interval
         c = p.c
         if adaptive:
-            demand = max(y_demand, cap) if sat else y_demand
-            self.r = [self.x_prior / demand if demand > p.a_min else None, *self.r]
-            self.r = self.r[: p.error_window]
-            known = [r for r in self.r if r is not None]
-            if len(known) >= MIN_ERRORS:
-                c = _quantile(known, p.target_exceedance)
+            over = sat if known else y_demand > in_force
+            self.debt = min(max(self.debt + over - p.target_exceedance, -CREDIT), DEBT)
+            self.e = [y_demand - self.x_prior, *self.e][: p.error_window]
+            if len(self.e) >= MIN_ERRORS:
+                q = _quantile(self.e, 1 - p.target_exceedance)
+                spread = max(_quantile(self.e, 0.75) - _quantile(self.e, 0.25), MIN_SPREAD_PCT)
+                wanted = x + q + p.calibration_gain * spread * self.debt
+                c = x / wanted if wanted > 0 and x > 0 else p.c_max
             c = min(max(c, p.c_min), p.c_max)
         # 3. predict
         self.x, self.P, self.gain = x, big_p, k
