@@ -195,9 +195,9 @@ def test_report_aggregates_and_marks_the_spread(tmp_path):
     # kalman (0.91-0.93) and last (0.905-0.925) overlap; hinf (0.51-0.53) is below both
     assert "kalman > hinf (code)" in slo_line and "last > hinf (code)" in slo_line
     assert "kalman > last" not in slo_line and "last > kalman" not in slo_line
-    assert slo_line.endswith("| 1 |")
+    assert slo_line.endswith("| 1 | 0 |")
     alloc_line = next(ln for ln in text.splitlines() if ln.startswith("| web alloc % |"))
-    assert alloc_line == "| web alloc % | - | 3 |"  # every controller at 71-73
+    assert alloc_line == "| web alloc % | - | 3 | 0 |"  # every controller at 71-73
     assert "Runs started on a busy machine: 3 of 9." in text
     assert "- wl1 siso kalman seed 2: CPU 0 (the tiers' CPU) 90 % busy" in text
 
@@ -210,6 +210,7 @@ def test_report_step_writes_the_markdown(tmp_path, capsys):
     assert text.startswith("# Testbed campaign report")
     assert "1 of 60 planned runs done" in text
     assert "Runs started on a busy machine: 0 of 1." in text
+    assert "| SLO obedience | - | 0 | 0 |" in text  # one controller: no pair at all
 
 
 def test_calibration_warning(tmp_path):

@@ -259,19 +259,21 @@ def spread_lines(
             f"**{mode.upper()}, {wl.upper()}**: differences beyond the seed spread "
             "(the seed ranges do not overlap)",
             "",
-            "| metric | pairs | within the spread |",
-            "|---|---|---:|",
+            "| metric | pairs | pairs within the spread | pairs with < 2 seeds |",
+            "|---|---|---:|---:|",
         ]
         for name, get in metrics:
-            beyond, within = [], 0
+            beyond, within, unknown = [], 0, 0
             for (ca, ra), (cb, rb) in itertools.combinations(group, 2):
                 va, vb = [get(s) for s in ra], [get(s) for s in rb]
-                if beyond_spread(va, vb):
+                if min(sum(map(math.isfinite, va)), sum(map(math.isfinite, vb))) < 2:
+                    unknown += 1
+                elif beyond_spread(va, vb):
                     hi, lo = (ca, cb) if np.mean(va) > np.mean(vb) else (cb, ca)
                     beyond.append(f"{cell_name(hi)} > {cell_name(lo)}")
                 else:
                     within += 1
-            lines.append(f"| {name} | {', '.join(beyond) or '-'} | {within} |")
+            lines.append(f"| {name} | {', '.join(beyond) or '-'} | {within} | {unknown} |")
         lines.append("")
     return lines
 
