@@ -70,7 +70,7 @@ SISO_CELLS = (
 MIMO_CONTROLLERS = ("kalman", "hinf", "mcckf")
 MIMO_EQUATIONS = "code"
 DEFAULT_DURATION_S = 250.0  # the paper's experiment
-# Per run besides the workload: quiet check ~3 s, set-up ~4-5 s (the database reused),
+# Per run besides the workload: quiet check ~3 s, set-up 2-4.3 s (the database reused),
 # tear-down ~1-2 s, the outputs ~2 s (docs/testbed/README.md, "Campaign").
 RUN_OVERHEAD_S = 15.0
 SPREAD_METRICS = (
