@@ -329,6 +329,8 @@ def _run_experiment(args: argparse.Namespace) -> int:
         )
     if args.repeat < 1:
         raise UsageError("--repeat must be >= 1")
+    if args.backend == "cgroup" and args.sweep:
+        raise UsageError("--sweep runs on the simulated host only")
     runner = experiment.run_controller
     if args.backend == "cgroup":
         from viresad.lab.testbed.run import run_testbed_controller, testbed_unavailable_reason
@@ -342,11 +344,8 @@ def _run_experiment(args: argparse.Namespace) -> int:
     params = _experiment_params(args, controllers)
     if args.static_clients != (args.clients is not None) or (args.clients or 1) < 1:
         raise UsageError("--static-clients and --clients N >= 1 go together")
-    if args.backend == "cgroup" and (args.mimo or args.sweep or args.clients):
-        raise UsageError("--mimo, --sweep and --clients run on the simulated host only")
-    theta = _overrides(args).get(
-        "theta"
-    )  # --theta with --mimo: the group's (else GROUP_DEFAULT_THETA)
+    # --theta with --mimo: the group's (else GROUP_DEFAULT_THETA)
+    theta = _overrides(args).get("theta")
     if args.mimo:
         for ctl in controllers:
             if experiment.uses_group(ctl, True):

@@ -113,6 +113,12 @@ def test_sweep_and_mimo_flags(tmp_path, capsys):
     assert main(["experiment", "--clients", "1000"]) == 2  # without --static-clients
 
 
+def test_the_testbed_refuses_a_sweep_before_looking_for_the_testbed(capsys):
+    args = ["experiment", "--backend", "cgroup", "--filters", "kalman", "--sweep", "c=0.7,0.9"]
+    assert main(args) == 2
+    assert "--sweep runs on the simulated host only" in capsys.readouterr().err
+
+
 def test_outputs_written(tmp_path, capsys):
     out = tmp_path / "exp"
     assert (
