@@ -1,4 +1,5 @@
-"""The README's 'Configuration in brief' states defaults and names: the declared ones."""
+"""What the README and CONTRIBUTING.md state of the code: the README's defaults and names are
+the declared ones, and CONTRIBUTING's benchmark table lists every benchmark."""
 
 import re
 
@@ -44,3 +45,12 @@ def test_every_built_in_backend_is_named():
     for module in backends.BUILTIN:
         name = module.rpartition(".")[2]
         assert f"`{name}`" in row, f"README: backend {name} not named in {row}"
+
+
+def test_every_benchmark_is_in_contributings_table():
+    text = (REPO / "CONTRIBUTING.md").read_text(encoding="utf-8")
+    listed = set(re.findall(r"^\| `(\w+\.py)` \|", text, flags=re.MULTILINE))
+    present = {p.name for p in (REPO / "benchmarks").glob("*.py")}
+    assert listed == present, (
+        f"CONTRIBUTING.md benchmarks: missing {present - listed}, gone {listed - present}"
+    )
