@@ -219,6 +219,17 @@ if yaml.__with_libyaml__:  # libyaml's parser is 5x faster; its composer recurse
     _Loader = _CLoader
 
 
+# Tags whose SafeConstructor function returns the value itself (not a generator): called
+# directly, without construct_object's bookkeeping for aliased collections (a fifth of
+# composing 12,400 domains:)
+_PLAIN_SCALARS = {
+    f"tag:yaml.org,2002:{name}": yaml.constructor.SafeConstructor.yaml_constructors[
+        f"tag:yaml.org,2002:{name}"
+    ]
+    for name in ("str", "int", "float", "bool", "null")
+}
+
+
 def _compose(text: str, source: str) -> tuple[Any, dict[Path_, tuple[int, int]], list[str]]:
     """Parse YAML into plain data plus the (line, column) of every key path. Aliases are
     expanded against a budget (MAX_NODES values, MAX_DEPTH levels: a cycle ends there too)."""
@@ -235,7 +246,8 @@ def _compose(text: str, source: str) -> tuple[Any, dict[Path_, tuple[int, int]],
 
     def scalar(n: yaml.Node) -> Any:
         try:
-            return loader.construct_object(n)
+            plain = _PLAIN_SCALARS.get(n.tag)
+            return plain(loader, n) if plain else loader.construct_object(n)
         except yaml.YAMLError:
             raise
         except Exception as exc:  # PyYAML's constructors raise what they meet: any is ours
@@ -468,13 +480,38 @@ def _short(value: Any, limit: int = 60) -> str:
 FILTER_KEYS = tuple(f.name for f in fields(FilterParams))
 
 
+_Made = dict[tuple[Any, ...], tuple[FilterParams, tuple[tuple[str, str], ...]]]
+
+
+def _atom(value: Any) -> tuple[str, Any]:
+    """A checked value as a key: its type's name and itself (a float as its hex)."""
+    return type(value).__name__, value.hex() if type(value) is float else value
+
+
 def _filter_params(
-    chk: Check, raw: dict[str, Any], path: Path_, base: FilterParams, grouped: bool = False
+    chk: Check,
+    raw: dict[str, Any],
+    path: Path_,
+    base: FilterParams,
+    grouped: bool = False,
+    made: _Made | None = None,
 ) -> FilterParams:
-    """`base` with the values of `raw` (a group's: `group_params`), every problem reported."""
+    """`base` with the values of `raw` (a group's: `group_params`), every problem reported.
+
+    `made`: the parameters already made from this `base`, by their values: 12,400 domains
+    of a few kinds of body then cost a few FilterParams and problems(), not 12,400."""
     values = chk.dataclass_fields(FilterParams, raw, path)
-    params = group_params(base, values) if grouped else replace(base, **values)
-    for name, message in params.problems(grouped=grouped):
+    # flat, of atoms (no work for the garbage collector); floats by hex: -0.0 == 0.0 but
+    # prints otherwise, and 1 == 1.0 == True
+    key = (grouped, *(x for k, v in values.items() for x in (k, *_atom(v))))
+    found = made.get(key) if made is not None else None
+    if found is None:
+        params = group_params(base, values) if grouped else replace(base, **values)
+        found = (params, tuple(params.problems(grouped=grouped)))
+        if made is not None:
+            made[key] = found
+    params, problems = found
+    for name, message in problems:
         chk.err((*path, name) if name in raw else path, f"{name} {message}")
     return params
 
@@ -526,13 +563,14 @@ def build(data: Any, source: str, marks: dict[Path_, tuple[int, int]] | None = N
     out["exclude"] = frozenset(exclude)
 
     domains: dict[str, FilterParams] = {}
+    made: _Made = {}  # from `controller`, shared by domains: and groups:
     if "domains" in top:
         raw = top["domains"]
         secs = chk.mapping(raw, ("domains",), tuple(raw) if isinstance(raw, dict) else ())
         for name, body in secs.items():
             p = ("domains", name)
             sec = chk.mapping(body, p, FILTER_KEYS)
-            domains[name] = _filter_params(chk, sec, p, controller)
+            domains[name] = _filter_params(chk, sec, p, controller, made=made)
             if name in exclude:
                 chk.err(p, "is also listed in exclude: it would never be controlled")
     out["domains"] = MappingProxyType(domains)
@@ -566,7 +604,7 @@ def build(data: Any, source: str, marks: dict[Path_, tuple[int, int]] | None = N
                 if d in exclude:
                     chk.err((*p, "domains"), f"{_short(d)} is excluded")
             own = {k: v for k, v in sec.items() if k != "domains"}
-            params = _filter_params(chk, own, p, controller, grouped=True)
+            params = _filter_params(chk, own, p, controller, grouped=True, made=made)
             groups.append(GroupSpec(gname, tuple(members), params))
     out["groups"] = tuple(groups)
 

@@ -180,3 +180,22 @@ def test_a_reload_never_ends_the_daemon_whatever_the_loader_raises(tmp_path, mon
     )
     assert invalid == 4 and loop.config == Config()
     assert "reload rejected, keeping the running config" in caplog.text
+
+
+def test_domains_with_the_same_body_each_get_their_own_problems(tmp_path):
+    """The parameters of equal bodies are made once (build's `made`): each domain still has
+    its own messages, and values equal in Python but printed otherwise are kept apart."""
+    path = tmp_path / "host.yaml"
+    path.write_text(
+        "domains:\n  a: {a_min: 0.0}\n  b: {a_min: -0.0}\n  c: {a_min: 0.0}\n"
+        "  d: {c: 1, a_max: 200}\n  e: {c: 1.0, a_max: 200}\n"
+    )
+    assert _problems(path) == [
+        f"{path}:2:7: domains.a.a_min: a_min must be in (0, 409600], got 0.0",
+        f"{path}:3:7: domains.b.a_min: a_min must be in (0, 409600], got -0.0",
+        f"{path}:4:7: domains.c.a_min: a_min must be in (0, 409600], got 0.0",
+    ]
+    path.write_text("domains:\n  d: {c: 1, a_max: 200}\n  e: {c: 1.0, a_max: 200}\n")
+    config = load(path)
+    assert config.params_for("d") == config.params_for("e")
+    assert config.params_for("d").a_max == 200.0
