@@ -4,6 +4,8 @@ Closed loop on the real ControlLoop with the fake backend, whose `pinned_ratio` 
 domain at its cap read (and serve) that share of it, as a busy real Xen host does.
 """
 
+import itertools
+
 import numpy as np
 import pytest
 from support.scripted import interval
@@ -11,43 +13,60 @@ from support.scripted import interval
 from viresad.backends.fake import DemandConfig, FakeBackend, FakeConfig, FakeDomainConfig
 from viresad.clock import ManualClock
 from viresad.config import Config
+from viresad.filters import guard as gd
 from viresad.filters.bank import DomainBank, SisoBank
 from viresad.loop import ControlLoop
-from viresad.metrics import Metrics
+from viresad.metrics import DomainStatus, Metrics
 from viresad.params import FILTERS, FilterParams, GroupSpec
 
 STEP_AT = 30  # intervals of 5 s before the demand step
+
+
+def run_loop(
+    filter_name: str,
+    ratio: float,
+    demand: DemandConfig,
+    *,
+    guard: str = "probe",
+    intervals: int = 50,
+    noise_pct: float = 2.0,
+    seed: int = 1,
+) -> tuple[list[DomainStatus], list[bool]]:
+    """Each interval's status of one 1-vCPU domain, and whether its demand was then limited
+    (the fake's backlog: work the cap left for later)."""
+    clock = ManualClock()
+    spec = FakeDomainConfig("g", vcpus=1, demand=demand, noise_pct=noise_pct, pinned_ratio=ratio)
+    backend = FakeBackend(FakeConfig(domains=(spec,), seed=seed), clock)
+    config = Config(controller=FilterParams(filter=filter_name, guard=guard))
+    loop = ControlLoop(config, backend, clock, Metrics(process=False))
+    loop.start()
+    states, limited = [], []
+    for _ in range(intervals):
+        snap = interval(loop, clock)
+        states.append(snap.domains[0])
+        limited.append(backend.domain_stats("g").backlog_pct_s > 0)
+    return states, limited
 
 
 def closed_loop(
     filter_name: str,
     ratio: float,
     *,
-    guard: str = "probe",
     pct: float = 20.0,
     step_pct: float = 80.0,
-    intervals: int = 50,
-    noise_pct: float = 2.0,
+    **kw,
 ) -> list[int]:
     """The cap in force after each interval, one 1-vCPU domain stepping pct -> step_pct."""
-    clock = ManualClock()
     demand = DemandConfig(model="step", pct=pct, step_pct=step_pct, at_s=STEP_AT * 5.0)
-    spec = FakeDomainConfig("g", vcpus=1, demand=demand, noise_pct=noise_pct, pinned_ratio=ratio)
-    backend = FakeBackend(FakeConfig(domains=(spec,)), clock)
-    config = Config(controller=FilterParams(filter=filter_name, guard=guard))
-    loop = ControlLoop(config, backend, clock, Metrics(process=False))
-    loop.start()
-    caps = []
-    for _ in range(intervals):
-        snap = interval(loop, clock)
-        caps.append(snap.domains[0].cap_pct if snap.domains else 0)
-    return caps
+    return [d.cap_pct for d in run_loop(filter_name, ratio, demand, **kw)[0]]
 
 
 # The printed H-infinity filter at a_max with demand 80 +- 2 has gains > 1: its cap dips to
-# 41-89 now and then with the guard off too (measured: closed_loop("hinf", 1.0, guard="off")),
-# a property of the filter, not a trap; the guard reaches the demand within 2 intervals.
-HINF_DIPS = pytest.mark.xfail(strict=True, reason="hinf's own overshoot at a_max, guard or not")
+# 40 now and then with the guard off too (measured: closed_loop("hinf", 1.0, guard="off",
+# intervals=150) at seeds 1-5: 4 of 5 dip), a property of the filter, not a trap; the guard
+# reaches the demand within 2 intervals. With the guard on it dips at seeds 3-5, not at
+# seed 1 (the usage at the cap of a dip now probes at once): so not strict.
+HINF_DIPS = pytest.mark.xfail(strict=False, reason="hinf's own overshoot at a_max, guard or not")
 
 
 @pytest.mark.parametrize("filter_name", FILTERS)
@@ -83,13 +102,54 @@ def test_guard_off_reproduces_the_trap():
     assert closed_loop("mcckf", 0.8)[-1] >= 0.9 * 80
 
 
-def test_perfectly_flat_usage_is_probed_once_then_held_out_of_the_ambiguous_zone():
-    """Flat usage at c x cap reads like a pin at ratio c: one probe, then a cap at which a
-    pinned domain would read more than it does."""
-    caps = closed_loop("last", 1.0, step_pct=20.0, intervals=40, noise_pct=0.0)
-    assert max(caps) <= 45
-    assert caps[-1] == caps[-10]  # settled: no more probes
-    assert 20.0 / caps[-1] < FilterParams().guard_min_ratio
+def test_perfectly_flat_usage_is_probed_with_a_doubling_back_off():
+    """Usage without any noise at c x cap is what a pin at r = c reads, to the last digit:
+    it is probed, each failed probe doubles the wait, and between probes the cap is the
+    paper's."""
+    demand = DemandConfig(model="constant", pct=20.0)
+    states, _ = run_loop("last", 1.0, demand, intervals=130, noise_pct=0.0)
+    starts = [k for k, d in enumerate(states) if d.probing]
+    waits = np.diff(starts)
+    assert len(starts) <= 6 and list(waits) == sorted(waits), starts
+    assert all(b >= 2 * a - 1 for a, b in itertools.pairwise(waits)), starts
+    between = [d.cap_pct for k, d in enumerate(states[2:], 2) if k not in starts]
+    assert set(between) == {25}, between  # 20 / 0.8
+
+
+# --- a steady guest on a host whose pinned guests read 0.85 of their cap (the real Xen) ------
+# A guest at usage = c x cap reads 0.8, a pinned one 0.85: a steady guest tells nothing, and
+# is never probed (the guard on the real Xen probed them; docs/operating.md).
+XEN_RATIO = 0.85
+STEADY_FILTERS = ("kalman", "mcckf", "last")  # hinf and adaptive: below
+
+
+@pytest.mark.parametrize("filter_name", STEADY_FILTERS)
+@pytest.mark.parametrize("pct", [20.0, 40.0, 60.0])
+@pytest.mark.parametrize("seed", [1, 2])
+def test_a_steady_flat_guest_is_never_probed(filter_name, pct, seed):
+    demand = DemandConfig(model="constant", pct=pct)
+    states, _ = run_loop(filter_name, XEN_RATIO, demand, intervals=200, noise_pct=1.0, seed=seed)
+    assert not any(d.probing for d in states), [k for k, d in enumerate(states) if d.probing]
+    assert not any(d.saturated for d in states)
+    usage = np.array([d.usage_pct for d in states])
+    caps = np.array([d.cap_pct for d in states])
+    paper = np.clip(usage[10:-1] / FilterParams().c, 20, 100)  # the caps of the paper
+    assert np.abs(caps[11:] - paper).max() <= 3, np.abs(caps[11:] - paper).max()
+
+
+@pytest.mark.parametrize("filter_name", FILTERS)
+@pytest.mark.parametrize(("pct", "noise_pct"), [(40.0, 1.0), (40.0, 3.0), (60.0, 4.0)])
+def test_a_steady_guest_is_probed_only_when_its_cap_limited_it(filter_name, pct, noise_pct):
+    """A noisy guest (1-s std-dev 3-4 points, beyond guard_flat x cap at 60 %) is probed only
+    where its own cap left work for later (the fake's backlog, at the end of one of the
+    HISTORY intervals the guard looked at: usage draining a backlog follows the cap up): the cap
+    following the noise down to below the demand (the headroom to a pin is only 0.85 / 0.8
+    here), hinf's gains > 1, adaptive's tighter headroom. Never where the cap left it alone."""
+    demand = DemandConfig(model="constant", pct=pct)
+    states, limited = run_loop(filter_name, XEN_RATIO, demand, intervals=200, noise_pct=noise_pct)
+    starts = [k for k, d in enumerate(states) if d.probing and not (k and states[k - 1].probing)]
+    seen = [any(limited[max(k - gd.HISTORY + 1, 0) : k + 1]) for k in starts]
+    assert all(seen), list(zip(starts, seen, strict=True))
 
 
 # --- the bank, one interval at a time ------------------------------------------------------
@@ -114,7 +174,9 @@ def test_probe_raises_the_cap_geometrically_and_learns_the_ratio():
     bank, s = bank_of(FilterParams(filter="kalman", guard="probe"))
     for _ in range(10):
         step(bank, s, 40.0, 50.0, std=3.0)  # noisy: not pinned
-    r = step(bank, s, 35.0, 50.0)  # flat at 0.7 x cap: may be pinned
+    r = step(bank, s, 35.0, 50.0)  # flat at 0.7 x cap, once: tells nothing yet
+    assert not r.probing[0]
+    r = step(bank, s, 35.0, 50.0)  # flat twice running: may be pinned
     assert r.saturated[0] == np.False_  # suspected, not sure: r unknown, below the cap
     assert r.probing[0]
     assert r.allocation[0] >= 1.5 * 50.0
@@ -128,17 +190,21 @@ def test_probe_raises_the_cap_geometrically_and_learns_the_ratio():
     assert r.allocation[0] == pytest.approx(100.0)  # 60 / (0.7 - 2 x 0.05) = a_max
 
 
-def test_a_failed_probe_backs_off_and_holds_the_cap_out_of_the_zone():
+def test_a_failed_probe_backs_off_and_each_failure_doubles_the_wait():
     bank, s = bank_of(FilterParams(filter="last", guard="probe"))
-    r = step(bank, s, 40.0, 50.0)
+    step(bank, s, 40.0, 50.0)
+    r = step(bank, s, 40.0, 50.0)  # flat twice running at 0.8 x cap: may be pinned
     assert r.probing[0] and r.allocation[0] == pytest.approx(75.0)
     r = step(bank, s, 40.0, 75.0)  # usage did not follow: it was not pinned
-    assert not r.probing[0]
-    assert np.isnan(r.pinned_ratio[0])
-    held = r.allocation[0]
-    assert held == pytest.approx(40.0 / (0.65 - 0.05))  # held below the zone's threshold
-    r = step(bank, s, 40.0, round(held))
-    assert not r.probing[0] and r.allocation[0] == pytest.approx(held)
+    assert not r.probing[0] and np.isnan(r.pinned_ratio[0])
+    assert r.allocation[0] == pytest.approx(40.0 / 0.8)  # the paper's cap, nothing held
+    probes, cap = [], 50.0
+    for k in range(4, 40):  # the same flat usage, every interval
+        r = step(bank, s, 40.0, cap)
+        cap = r.allocation[0]
+        if r.probing[0]:
+            probes.append(k)
+    assert probes == [3 + 4, 8 + 8, 17 + 16], probes  # failed at 3, 8, 17
 
 
 def test_throttling_is_saturation_below_the_ratio():
@@ -154,7 +220,8 @@ def test_the_host_prior_serves_domains_that_never_probed():
     y = np.array([35.0, 35.0, 30.0])
     caps = np.array([50.0, 50.0, 60.0])
     std = np.array([0.0, 0.0, 3.0])
-    bank.step(slots, y, caps, usage_std=std)
+    for _ in range(2):  # flat twice running: the first two may be pinned
+        bank.step(slots, y, caps, usage_std=std)
     r = bank.step(slots, np.array([52.0, 52.0, 30.0]), np.array([75.0, 75.0, 60.0]), usage_std=std)
     assert r.pinned_ratio[:2] == pytest.approx([0.7, 0.7])
     assert bank.guard.host_ratio() == pytest.approx(0.7)
@@ -191,7 +258,9 @@ def test_rows_are_independent_and_a_removed_slot_starts_clean():
     bank = SisoBank()
     a, b = bank.add(FilterParams(guard="probe")), bank.add(FilterParams(guard="probe"))
     slots = np.array([a, b])
-    bank.step(slots, np.array([35.0, 10.0]), np.array([50.0, 40.0]), usage_std=np.array([0, 3.0]))
+    for _ in range(2):
+        y, caps, std = np.array([35.0, 10.0]), np.array([50.0, 40.0]), np.array([0, 3.0])
+        bank.step(slots, y, caps, usage_std=std)
     r = bank.step(slots, np.array([52.0, 10.0]), np.array([75.0, 40.0]))
     assert r.pinned_ratio[0] == pytest.approx(0.7) and np.isnan(r.pinned_ratio[1])
     bank.remove(a)
@@ -205,7 +274,8 @@ def test_mimo_group_members_are_guarded_each():
     bank = DomainBank(lambda name: FilterParams(guard="probe"), [group])
     names = ["web", "db"]
     usage = np.array([35.0, 10.0])
-    r = bank.step(names, usage, np.array([50.0, 40.0]), usage_std=np.array([0.0, 3.0]))
+    for _ in range(2):
+        r = bank.step(names, usage, np.array([50.0, 40.0]), usage_std=np.array([0.0, 3.0]))
     assert list(r.probing) == [True, False]
     assert r.allocation[0] >= 75.0
     r = bank.step(names, np.array([52.0, 10.0]), np.array([75.0, 40.0]))
@@ -218,7 +288,8 @@ def test_one_vectorised_step_probes_10000_domains():
     n = 10_000
     slots = np.array([bank.add(FilterParams(guard="probe")) for _ in range(n)])
     y = np.full(n, 35.0)
-    r = bank.step(slots, y, np.full(n, 50.0), usage_std=np.zeros(n))
+    for _ in range(2):
+        r = bank.step(slots, y, np.full(n, 50.0), usage_std=np.zeros(n))
     assert r.probing.shape == (n,) and r.probing.all()
     assert (r.allocation >= FilterParams().guard_growth * 50.0 - 1e-9).all()
 

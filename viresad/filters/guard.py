@@ -11,26 +11,39 @@ The guard is a stage between the filter and the allocation, per domain (aligned 
 percent of one pCPU), acting only where the cap in force is known (the daemon; a replayed
 trace has no cap that censored it, so the guard leaves replay as it was):
 
-1. pinned     p(k) = y(k) >= t x cap(k) and the interval's 1-s samples are flat
-              (usage_std <= guard_flat x cap; unknown std, as with one sample per interval,
-              counts as flat), or the backend's
-              throttled share >= throttle_threshold. t = r - guard_margin once r is known
-              (the domain's own, else the host's median), guard_min_ratio before.
-              Where the backend counts throttling, only the counters decide.
+1. pinned     only on evidence. A steady guest at usage = c x cap reads like a pin at r = c,
+              and on a real host its 1-s samples are no flatter pinned than not: a level
+              tells nothing. Evidence is one of
+              - tracking: over the last HISTORY intervals the cap in force moved the same
+                way by >= TRACK_MOVE in all (down, as in the trap where r < c; up, slowly,
+                where r is just above c) while usage / cap stayed within TRACK_BAND, at
+                >= guard_min_ratio, this interval's 1-s samples within guard_flat x cap
+                (a pinned interval's are): usage followed the cap, not a demand of its own;
+              - usage at the cap itself, y >= (1 - guard_margin) x cap;
+              - the 1-s samples flatter than FLAT_ALONE x cap (and guard_flat x cap) in two
+                intervals running (no demand is that flat; a pinned domain is, where the
+                accounting is exact), at y >= t x cap: t = r - guard_margin once r is known
+                (the domain's own, else the host's median), guard_min_ratio before;
+              - the probe in flight was followed and usage still reads r x cap;
+              - where the backend counts throttling (cgroup), only its throttled share
+                >= throttle_threshold: the counters say it, nothing is guessed.
 2. probe      a pinned domain, not backing off, with room below a_max gets
               a(k+1) >= guard_growth x cap(k) (geometric; caps.py bounds it at 100 x vCPUs).
 3. outcome    one interval later: usage followed the cap up (rose by at least
               guard_margin x the old cap) -> it was pinned: r learns y / cap of the pinned interval
               (a running mean), and a domain still pinned probes again; usage did not
               follow -> it was not pinned: no probe for BACKOFF_MIN intervals, doubling
-              at each failed probe up to BACKOFF_MAX (a steady domain never drifts up).
+              at each failed probe up to BACKOFF_MAX; only usage at the cap or throttling
+              cut a back-off short (the weaker evidence waits: a steady domain never drifts
+              up).
 4. bound      while pinned (or after a probe that was followed), demand >= y: the filter's
               posterior is raised to y (a censored update), so the hand-back starts from
               above the demand, not from the censored history.
 5. separate   once r is known, a(k+1) >= x(k+1|k) / (r - 2 guard_margin): an unpinned
               domain then reads at most r - 2 margin of its cap, a margin below the pinned
-              test, so it never looks pinned (the paper's x / c where r - 2 margin >= c:
-              no change on a host whose pinned domains read their cap); then [a_min, a_max].
+              test, and a host with r < c serves its demand (the paper's x / c where
+              r - 2 margin >= c: no change on a host whose pinned domains read their cap);
+              then [a_min, a_max].
 
 `guard: off` leaves the paper's filters exactly as specified. The same Guard serves the
 SISO bank (one row per slot) and each MIMO group (one row per member).
@@ -49,6 +62,16 @@ BACKOFF_MIN = 4  # intervals without a probe after a failed one; doubles each ti
 BACKOFF_MAX = 64  # 5.3 minutes at 5 s
 LEARN_WEIGHT = 0.5  # weight of a new pinned reading in r's running mean
 HOST_EVERY = 12  # intervals between recomputations of the host's r (1 min at 5 s)
+# Step 1's tracking test: over HISTORY intervals (HISTORY - 1 moves of the cap) the cap moved
+# the same way by >= TRACK_MOVE in all, usage / cap within a band of TRACK_BAND. In the trap
+# at r = 0.7 (c = 0.8) the cap falls 12 % an interval; at r = 0.85 it climbs 6 % (last).
+HISTORY = 4
+TRACK_MOVE = 0.12
+TRACK_BAND = 0.04
+# Step 1's flat test: 1-s samples with a std-dev below this share of the cap (0.1 point at a
+# cap of 50, xentop's resolution) in two intervals running. Five samples of a demand with
+# noise s have a std-dev below 0.1 s once in 3,000 intervals; twice running, once in 10^7.
+FLAT_ALONE = 0.002
 
 # The FilterParams fields the guard reads, one array each (bank.py's _PARAM_FIELDS takes them).
 PARAM_FIELDS = (
@@ -71,7 +94,11 @@ class Guard:
         self.probe_usage = np.full(capacity, np.nan)  # usage then
         self.backoff_until = np.zeros(capacity, dtype=np.int64)  # first interval to probe
         self.backoff_len = np.full(capacity, BACKOFF_MIN, dtype=np.int64)
-        self.fail_usage = np.full(capacity, np.inf)  # usage at the last failed probe
+        # the last HISTORY intervals' cap in force and usage / cap, newest first (NaN: none);
+        # one row per interval, so each operation runs on contiguous rows of all domains
+        self.cap_hist = np.full((HISTORY, capacity), np.nan)
+        self.ratio_hist = np.full((HISTORY, capacity), np.nan)
+        self.was_flat = np.zeros(capacity, dtype=bool)  # the last interval's flat test
         self.interval = 0
         self._host_ratio = np.nan  # median of the learned r's: the prior of the others
         self._host_at = 0  # interval of its last recomputation
@@ -85,20 +112,24 @@ class Guard:
             ("probe_usage", np.nan),
             ("backoff_until", 0),
             ("backoff_len", BACKOFF_MIN),
-            ("fail_usage", np.inf),
+            ("cap_hist", np.nan),
+            ("ratio_hist", np.nan),
+            ("was_flat", False),
         ):
             old = getattr(self, name)
-            new = np.full(capacity, fill, dtype=old.dtype)
-            new[:n] = old
+            new = np.full((*old.shape[:-1], capacity), fill, dtype=old.dtype)
+            new[..., :n] = old
             setattr(self, name, new)
 
     def reset(self, rows: int | slice | np.ndarray) -> None:
-        """Forget a domain's probe and backoff (a reboot); its r stays a host fact."""
+        """Forget a domain's probe, backoff and history (a reboot); its r stays a host fact."""
         self.probe_cap[rows] = np.nan
         self.probe_usage[rows] = np.nan
         self.backoff_until[rows] = 0
         self.backoff_len[rows] = BACKOFF_MIN
-        self.fail_usage[rows] = np.inf
+        self.cap_hist[:, rows] = np.nan
+        self.ratio_hist[:, rows] = np.nan
+        self.was_flat[rows] = False
 
     def forget(self, rows: int | slice | np.ndarray) -> None:
         """A removed domain: nothing of it stays."""
@@ -116,6 +147,25 @@ class Guard:
             self._host_stale = False
             self._host_at = self.interval
         return self._host_ratio
+
+    def _tracking(
+        self, rows: slice | np.ndarray, cap: np.ndarray, reading: np.ndarray, lo: np.ndarray
+    ) -> np.ndarray:
+        """Push this interval into the history; True where usage followed the cap (step 1)."""
+        caps, ratios = self.cap_hist[:, rows], self.ratio_hist[:, rows]
+        caps[1:], ratios[1:] = caps[:-1].copy(), ratios[:-1].copy()
+        caps[0], ratios[0] = cap, reading
+        if not isinstance(rows, slice):  # fancy indexing made a copy
+            self.cap_hist[:, rows], self.ratio_hist[:, rows] = caps, ratios
+        with np.errstate(invalid="ignore"):  # NaN (an interval without a cap) fails all
+            up, down = caps[0] >= caps[1], caps[0] <= caps[1]
+            for j in range(1, HISTORY - 1):
+                up &= caps[j] >= caps[j + 1]
+                down &= caps[j] <= caps[j + 1]
+            total = caps[0] / caps[-1]
+            moved = (up & (total >= 1.0 + TRACK_MOVE)) | (down & (total <= 1.0 - TRACK_MOVE))
+            low = ratios.min(axis=0)
+            return moved & (ratios.max(axis=0) - low <= TRACK_BAND) & (low >= lo)
 
     def start(
         self,
@@ -137,6 +187,7 @@ class Guard:
         if not known.any():
             return None
         safe_cap = np.where(known, cap, 1.0)
+        margin = par["guard_margin"]
 
         # 3. the outcome of the probe in flight (started one interval ago)
         probe_cap, probe_usage = self.probe_cap[rows], self.probe_usage[rows]
@@ -144,13 +195,12 @@ class Guard:
         with np.errstate(invalid="ignore", divide="ignore"):
             rise = safe_cap / probe_cap
             followed = in_flight & (rise >= MIN_RISE)
-            followed &= y >= probe_usage + par["guard_margin"] * probe_cap
+            followed &= y >= probe_usage + margin * probe_cap
             pinned_reading = probe_usage / probe_cap
         failed = in_flight & ~followed
         if followed.any():
             old = self.ratio[rows]
-            lo = par["guard_min_ratio"]
-            seen = np.clip(pinned_reading, lo, 1.0)
+            seen = np.clip(pinned_reading, par["guard_min_ratio"], 1.0)
             mixed = np.where(np.isfinite(old), (1 - LEARN_WEIGHT) * old + LEARN_WEIGHT * seen, seen)
             self.ratio[rows] = np.where(followed, mixed, old)
             self._host_stale = True
@@ -161,55 +211,43 @@ class Guard:
                 failed, self.interval + length, self.backoff_until[rows]
             )
             self.backoff_len[rows] = np.where(failed, np.minimum(2 * length, BACKOFF_MAX), length)
-            self.fail_usage[rows] = np.where(failed, probe_usage, self.fail_usage[rows])
         self.probe_cap[rows] = np.where(in_flight, np.nan, probe_cap)
         self.probe_usage[rows] = np.where(in_flight, np.nan, probe_usage)
 
-        # 1. pinned: at the (learned) reading ratio of the cap, with flat samples, or throttled
+        # 1. pinned, on evidence only (the module's docstring)
         ratio = self.ratio[rows]
         host = self.host_ratio()
         if np.isfinite(host):
             ratio = np.where(np.isfinite(ratio), ratio, host)
-        threshold = np.where(
-            np.isfinite(ratio), ratio - par["guard_margin"], par["guard_min_ratio"]
+        threshold = np.where(np.isfinite(ratio), ratio - margin, par["guard_min_ratio"])
+        reading = np.where(known, y / safe_cap, np.nan)
+        tracking = self._tracking(
+            rows, np.where(known, cap, np.nan), reading, par["guard_min_ratio"]
         )
         with np.errstate(invalid="ignore"):
-            flat = True if usage_std is None else ~(usage_std > par["guard_flat"] * safe_cap)
+            spread = np.full(len(y), np.nan) if usage_std is None else usage_std / safe_cap
+            flat_now = known & (spread <= np.minimum(FLAT_ALONE, par["guard_flat"]))
+            flat = flat_now & self.was_flat[rows]
+            self.was_flat[rows] = flat_now
+            # a pinned interval's samples are within guard_flat (unknown: one sample each)
+            tracking &= ~(spread > par["guard_flat"])
             throttling = (
                 False
                 if throttled is None
                 else np.nan_to_num(throttled, nan=0.0) >= par["throttle_threshold"]
             )
+        at_cap = reading >= 1.0 - margin
+        still = followed & (reading >= threshold)
         # where the backend counts throttling (cgroup), the counters say it: no guessing
         counted = False if throttled is None else np.isfinite(throttled)
-        at_ratio = (y >= threshold * safe_cap) & flat & ~counted
-        pinned = known & (at_ratio | throttling)
-        # what the saturated gauge shows: pinned beyond doubt (usage at the cap itself, a
+        guessed = ((flat & (reading >= threshold)) | tracking | at_cap | still) & ~counted
+        pinned = known & (guessed | throttling)
+        # what the saturated gauge shows: pinned beyond doubt (usage at the cap itself, at a
         # learned r, throttling, or a probe that usage followed), not merely suspected
-        at_cap = y >= (1.0 - par["guard_margin"]) * safe_cap
-        sure = known & ((at_ratio & (np.isfinite(ratio) | at_cap)) | throttling | followed)
-        # a failed probe holds the next one off, unless usage rose past its level since
-        # (or reads the cap itself): then the domain is in a new situation
-        risen = (y > self.fail_usage[rows] + par["guard_margin"] * safe_cap) | at_cap
-        # step 2b: a flat domain whose probe failed, r unknown, is held out of the zone where
-        # pinned and unpinned read alike, so a later pin shows (its usage enters the zone)
-        held = known & flat & ~counted & np.isfinite(self.fail_usage[rows])
-        held &= ~np.isfinite(ratio)
-        floor = np.where(held, y / np.maximum(threshold - par["guard_margin"], 0.05), 0.0)
-        return GuardStep(
-            self,
-            rows,
-            known,
-            pinned,
-            followed,
-            throttling,
-            safe_cap,
-            ratio,
-            y,
-            sure,
-            risen,
-            floor,
-        )
+        sure = known & ((guessed & (np.isfinite(ratio) | at_cap)) | throttling | followed)
+        # usage at the cap itself or throttling cut a back-off short; weaker evidence waits
+        urgent = known & ((at_cap & ~counted) | throttling | followed)
+        return GuardStep(self, rows, known, pinned, followed, urgent, safe_cap, ratio, y, sure)
 
 
 @dataclass(frozen=True)
@@ -219,15 +257,13 @@ class GuardStep:
     guard: Guard
     rows: slice | np.ndarray
     known: np.ndarray  # guard on and the cap in force known
-    pinned: np.ndarray  # step 1 (what the saturated gauge shows)
+    pinned: np.ndarray  # step 1
     followed: np.ndarray  # step 3: the probe in flight was followed
-    throttling: np.ndarray | bool
+    urgent: np.ndarray  # evidence that may probe during a back-off
     cap: np.ndarray  # the cap in force (1 where unknown)
     ratio: np.ndarray  # the domain's r, else the host's (NaN where neither is known)
     usage: np.ndarray
     sure: np.ndarray  # pinned beyond doubt (the saturated gauge)
-    risen: np.ndarray  # usage rose past the level of the last failed probe
-    floor: np.ndarray  # step 2b's least allocation (0 where not held)
 
     def bound(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         """Step 4: demand >= y while pinned."""
@@ -245,11 +281,11 @@ class GuardStep:
         apart = np.maximum(self.ratio - 2.0 * par["guard_margin"], 0.05)
         with np.errstate(invalid="ignore"):
             separated = np.where(np.isfinite(self.ratio), prediction / apart, 0.0)
-            scaled = np.maximum(alloc, np.maximum(separated, self.floor))
+            scaled = np.maximum(alloc, separated)
         scaled = np.where(self.known, scaled, alloc)
         room = self.cap < a_max * (1.0 - 1e-9)
-        may = (g.interval >= g.backoff_until[self.rows]) | self.risen
-        probe = self.pinned & room & (may | self.followed | self.throttling)
+        may = (g.interval >= g.backoff_until[self.rows]) | self.urgent
+        probe = self.pinned & room & may
         if probe.any():
             scaled = np.where(probe, np.maximum(scaled, par["guard_growth"] * self.cap), scaled)
             g.probe_cap[self.rows] = np.where(probe, self.cap, g.probe_cap[self.rows])
