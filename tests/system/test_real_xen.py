@@ -171,13 +171,13 @@ def scenario(request):
     img = rx.build_images()
     build_s = time.monotonic() - t
     h = rx.boot(request.param, img=img)
-    try:
+    try:  # pytest.fail (a BaseException) inside must power off too, or QEMU is left running
         res = run_scenario(h)
     except Exception:
         log = h.daemon_log()[-3000:]
-        h.poweroff()
         raise RuntimeError(f"scenario failed; daemon log tail:\n{log}") from None
-    h.poweroff()
+    finally:
+        h.poweroff()
     res["build_s"] = build_s
     res["wall_s"] = time.monotonic() - t
     print(
