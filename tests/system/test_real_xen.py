@@ -17,6 +17,7 @@ One boot per scheduler runs one scenario (the `scenario` fixture); the tests che
 from __future__ import annotations
 
 import os
+import re
 import sys
 import time
 
@@ -44,6 +45,11 @@ LATE_DUTY_PCT = 60  # `late`'s demand after its step
 STEP_INTERVALS = 8
 
 
+# VIRESAD_REALXEN_GUARD=probe|off runs the suite with that saturation guard for every guest
+# (an experiment: the committed default is what config/host.yaml leaves it at)
+GUARD = os.environ.get("VIRESAD_REALXEN_GUARD", "")
+
+
 def config(dry_run: bool = False, on_exit: str = "restore") -> str:
     text = (REPO / "config" / "host.yaml").read_text()
     for old, new in (
@@ -53,6 +59,9 @@ def config(dry_run: bool = False, on_exit: str = "restore") -> str:
     ):
         assert old in text, f"config/host.yaml no longer has {old!r}"
         text = text.replace(old, new)
+    if GUARD:
+        text, found = re.subn(r"(?m)^(  guard:) *\S+", rf"\1 {GUARD}", text, count=1)
+        assert found, "config/host.yaml no longer has the controller's guard"
     return text
 
 
