@@ -153,9 +153,12 @@ def test_an_invalid_config_is_refused_naming_file_line_and_key(ran, key):
             assert re.match(rf"viresad: error: {path}:\d+:\d+: \S", line), line
 
 
-@pytest.mark.parametrize("key", NON_CONFIGS)
-def test_what_is_no_config_file_is_refused_in_one_line(ran, key):
-    _, message = NON_CONFIGS[key]
+UNOPENED = {**NON_CONFIGS, **NON_TRACES}
+
+
+@pytest.mark.parametrize("key", UNOPENED)
+def test_what_is_no_config_or_no_trace_file_is_refused_in_one_line(ran, key):
+    _, message = UNOPENED[key]  # a FIFO, a device, a directory, 50 MB, not UTF-8, missing
     assert _refused(ran[key]) == [f"viresad: error: {ran[key].path}{message}"]
 
 
@@ -171,12 +174,6 @@ def test_a_corrupt_gzip_or_a_huge_flag_is_refused_in_one_line(ran, key):
     [line] = _refused(ran[key], about_the_file=key not in FLAGGED)  # a flag's is about it
     _, message = REPLAYS[key]
     assert message in line, line
-
-
-@pytest.mark.parametrize("key", NON_TRACES)
-def test_a_fifo_or_a_device_as_trace_is_refused_in_one_line(ran, key):
-    _, message = NON_TRACES[key]
-    assert _refused(ran[key]) == [f"viresad: error: {ran[key].path}{message}"]
 
 
 @pytest.mark.parametrize("key", GOOD)
