@@ -14,6 +14,7 @@ rules that hold for the selected backend.
 
 from __future__ import annotations
 
+import difflib
 import math
 import os
 from collections.abc import Mapping
@@ -343,7 +344,7 @@ class Check:
         known = frozenset(allowed)  # `in allowed` is quadratic for domains: of 10,000 names
         for key in value:
             if key not in known:
-                self.err((*path, key), f"unknown key (allowed: {', '.join(allowed)})")
+                self.err((*path, key), _unknown_key(key, allowed))
         return {k: v for k, v in value.items() if k in known}
 
     def typed(self, value: Any, path: Path_, kind: str) -> Any:
@@ -666,6 +667,19 @@ def _valid_listen(listen: str) -> bool:
     host, sep, port = listen.rpartition(":")
     digits = port.isascii() and port.isdigit() and len(port) <= 5  # not "²" nor "٣"
     return bool(sep and host) and digits and 0 <= int(port) <= 65535 and host.isprintable()
+
+
+LIST_ALLOWED_UP_TO = 12  # more keys than this: the likely ones and the reference instead
+
+
+def _unknown_key(key: Any, allowed: tuple[str, ...]) -> str:
+    """Every allowed key where there are few; else the close ones (a typo) and the reference,
+    so the line stays short however many keys a section has."""
+    if len(allowed) <= LIST_ALLOWED_UP_TO:
+        return f"unknown key (allowed: {', '.join(allowed)})"
+    close = difflib.get_close_matches(str(key)[:100], allowed, n=3)
+    hint = f"did you mean {' or '.join(close)}? " if close else ""
+    return f"unknown key ({hint}{len(allowed)} keys allowed here: docs/configuration.md)"
 
 
 def _read(path: str | Path, source: str) -> str:

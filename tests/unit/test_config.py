@@ -4,6 +4,7 @@ import os
 import re
 import subprocess
 import sys
+from dataclasses import fields
 
 import pytest
 import yaml
@@ -17,6 +18,7 @@ from viresad.clock import ManualClock
 from viresad.config import MAX_CONFIG_BYTES, MAX_NODES, Config, ConfigError, load
 from viresad.loop import ControlLoop
 from viresad.metrics import Metrics
+from viresad.params import FilterParams
 
 
 @pytest.mark.parametrize(("text", "fragments"), INVALID)
@@ -199,3 +201,16 @@ def test_domains_with_the_same_body_each_get_their_own_problems(tmp_path):
     config = load(path)
     assert config.params_for("d") == config.params_for("e")
     assert config.params_for("d").a_max == 200.0
+
+
+def test_an_unknown_controller_key_names_the_close_ones_not_all_thirty(tmp_path):
+    path = tmp_path / "host.yaml"
+    path.write_text("controller:\n  filtr: kalman\n  zzzz: 1\n")
+    with pytest.raises(ConfigError) as exc:
+        load(path)
+    typo, stranger = exc.value.problems
+    assert typo.endswith(
+        "controller.filtr: unknown key (did you mean filter? "
+        f"{len(fields(FilterParams))} keys allowed here: docs/configuration.md)"
+    )
+    assert "did you mean" not in stranger and "docs/configuration.md" in stranger
