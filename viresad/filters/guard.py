@@ -17,8 +17,9 @@ trace has no cap that censored it, so the guard leaves replay as it was):
               - tracking: over the last HISTORY intervals the cap in force moved the same
                 way by >= TRACK_MOVE in all (down, as in the trap where r < c; up, slowly,
                 where r is just above c) while usage / cap stayed within TRACK_BAND, at
-                >= guard_min_ratio, this interval's 1-s samples within guard_flat x cap
-                (a pinned interval's are): usage followed the cap, not a demand of its own;
+                >= guard_min_ratio, and usage moved with it (log-log slope >= TRACK_SLOPE):
+                usage followed the cap, not a demand of its own (the
+                1-s samples do not enter: on the real Xen they are as noisy pinned as not);
               - usage at the cap itself, y >= (1 - guard_margin) x cap;
               - the 1-s samples flatter than FLAT_ALONE x cap (and guard_flat x cap) in two
                 intervals running (no demand is that flat; a pinned domain is, where the
@@ -64,10 +65,13 @@ LEARN_WEIGHT = 0.5  # weight of a new pinned reading in r's running mean
 HOST_EVERY = 12  # intervals between recomputations of the host's r (1 min at 5 s)
 # Step 1's tracking test: over HISTORY intervals (HISTORY - 1 moves of the cap) the cap moved
 # the same way by >= TRACK_MOVE in all, usage / cap within a band of TRACK_BAND. In the trap
-# at r = 0.7 (c = 0.8) the cap falls 12 % an interval; at r = 0.85 it climbs 6 % (last).
-HISTORY = 4
-TRACK_MOVE = 0.12
-TRACK_BAND = 0.04
+# at r = 0.7 (c = 0.8) the cap falls 12 % an interval (last), 3-5 % (mcckf, the busy real
+# Xen host); at r = 0.85 it climbs 6 % (last). A pinned guest's usage / cap on the real Xen
+# jitters by +-0.05 from one interval to the next, as an unpinned one's does.
+HISTORY = 5
+TRACK_MOVE = 0.15
+TRACK_BAND = 0.12
+TRACK_SLOPE = 0.5
 # Step 1's flat test: 1-s samples with a std-dev below this share of the cap (0.1 point at a
 # cap of 50, xentop's resolution) in two intervals running. Five samples of a demand with
 # noise s have a std-dev below 0.1 s once in 3,000 intervals; twice running, once in 10^7.
@@ -165,7 +169,16 @@ class Guard:
             total = caps[0] / caps[-1]
             moved = (up & (total >= 1.0 + TRACK_MOVE)) | (down & (total <= 1.0 - TRACK_MOVE))
             low = ratios.min(axis=0)
-            return moved & (ratios.max(axis=0) - low <= TRACK_BAND) & (low >= lo)
+            steady = (ratios.max(axis=0) - low <= TRACK_BAND) & (low >= lo)
+            # usage moved with the cap: the least-squares slope of log usage on log cap over
+            # the window >= TRACK_SLOPE (1 pinned; 0 for a usage of its own the cap moved
+            # around, as when the guard's own r moves the caps)
+            log_cap = np.log(caps)
+            log_use = log_cap + np.log(np.maximum(ratios, 1e-9))
+            dc = log_cap - log_cap.mean(axis=0)
+            du = log_use - log_use.mean(axis=0)
+            slope = (dc * du).sum(axis=0) / np.maximum((dc * dc).sum(axis=0), 1e-12)
+            return moved & steady & (slope >= TRACK_SLOPE)
 
     def start(
         self,
@@ -229,8 +242,6 @@ class Guard:
             flat_now = known & (spread <= np.minimum(FLAT_ALONE, par["guard_flat"]))
             flat = flat_now & self.was_flat[rows]
             self.was_flat[rows] = flat_now
-            # a pinned interval's samples are within guard_flat (unknown: one sample each)
-            tracking &= ~(spread > par["guard_flat"])
             throttling = (
                 False
                 if throttled is None
