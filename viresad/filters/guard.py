@@ -169,16 +169,19 @@ class Guard:
             total = caps[0] / caps[-1]
             moved = (up & (total >= 1.0 + TRACK_MOVE)) | (down & (total <= 1.0 - TRACK_MOVE))
             low = ratios.min(axis=0)
-            steady = (ratios.max(axis=0) - low <= TRACK_BAND) & (low >= lo)
-            # usage moved with the cap: the least-squares slope of log usage on log cap over
-            # the window >= TRACK_SLOPE (1 pinned; 0 for a usage of its own the cap moved
-            # around, as when the guard's own r moves the caps)
-            log_cap = np.log(caps)
-            log_use = log_cap + np.log(np.maximum(ratios, 1e-9))
+            out = moved & (ratios.max(axis=0) - low <= TRACK_BAND) & (low >= lo)
+        # usage moved with the cap: the least-squares slope of log usage on log cap over the
+        # window >= TRACK_SLOPE (1 pinned; 0 for a usage of its own the cap moved around, as
+        # when the guard's own r moves the caps); only where the rest holds (few domains)
+        idx = np.flatnonzero(out)
+        if len(idx):
+            log_cap = np.log(caps[:, idx])
+            log_use = log_cap + np.log(np.maximum(ratios[:, idx], 1e-9))
             dc = log_cap - log_cap.mean(axis=0)
             du = log_use - log_use.mean(axis=0)
             slope = (dc * du).sum(axis=0) / np.maximum((dc * dc).sum(axis=0), 1e-12)
-            return moved & steady & (slope >= TRACK_SLOPE)
+            out[idx] = slope >= TRACK_SLOPE
+        return out
 
     def start(
         self,
