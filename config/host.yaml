@@ -42,9 +42,9 @@ controller:
   equations: printed          # the filters' equations as printed in the paper, or as in the authors' code
   process_noise: window       # W(k) from the last `window` usage differences, or fixed: W = w0 at every interval
   guard: off                  # probe: raise the cap of a domain pinned at it until usage stops following; off: the paper's filters exactly
-  guard_min_ratio: 0.65       # guard: usage >= this share of the cap (flat samples) may be pinned, until r is learned
-  guard_margin: 0.05          # guard: once r is learned, usage >= (r - margin) x cap (flat samples) is pinned
-  guard_flat: 0.05            # guard: a pinned interval's 1-s samples have a std-dev <= this share of the cap
+  guard_min_ratio: 0.65       # guard: usage / cap at or above this share can count as pinned (tracking the cap, or flat samples until r is learned)
+  guard_margin: 0.05          # guard: usage >= (1 - margin) x cap is pinned; a probe is followed when usage rises by margin x the old cap
+  guard_flat: 0.05            # guard: 1-s samples with a std-dev <= min(this, 0.002) x cap, two intervals running, count as pinned
   guard_growth: 1.5           # guard: a probe's next cap >= growth x the cap in force
 
 # Per-guest overrides, by xl domain name.

@@ -172,19 +172,22 @@ class FilterParams:
     )
     guard_min_ratio: float = setting(
         0.65,
-        "guard: usage >= this share of the cap (flat samples) may be pinned, until r is learned",
+        "guard: usage / cap at or above this share can count as pinned (tracking the cap, or "
+        "flat samples until r is learned)",
         **_SHARE,
     )
     guard_margin: float = setting(
         0.05,
-        "guard: once r is learned, usage >= (r - margin) x cap (flat samples) is pinned",
+        "guard: usage >= (1 - margin) x cap is pinned; a probe is followed when usage rises by "
+        "margin x the old cap",
         minimum=0.0,
         maximum=0.5,
         max_open=True,
     )
     guard_flat: float = setting(
         0.05,
-        "guard: a pinned interval's 1-s samples have a std-dev <= this share of the cap",
+        "guard: 1-s samples with a std-dev <= min(this, 0.002) x cap, two intervals running, "
+        "count as pinned",
         minimum=0.0,
         maximum=1.0,
     )
