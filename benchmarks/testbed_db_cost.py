@@ -24,12 +24,12 @@ import time
 from viresad.lab.testbed import app as app_mod
 from viresad.lab.testbed.client import Session, TransitionTable
 from viresad.lab.testbed.db import PostgresCluster, Sizes, database, ids, prepare
+from viresad.lab.testbed.quiet import parse_proc_stat
 
 
 def cpu_s(pid: int) -> float:
     with open(f"/proc/{pid}/stat", encoding="ascii") as fh:
-        f = fh.read().rsplit(")", 1)[1].split()
-    return (int(f[11]) + int(f[12])) / os.sysconf("SC_CLK_TCK")
+        return parse_proc_stat(fh.read())[1] / os.sysconf("SC_CLK_TCK")
 
 
 def main(argv: list[str] | None = None) -> int:

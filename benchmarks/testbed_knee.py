@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from viresad.lab.reproduction import paper_params
-from viresad.lab.results import SLO_S
+from viresad.lab.results import INTERVAL_S, SLO_S
 from viresad.lab.testbed import quiet
 from viresad.lab.testbed.run import (
     PAPER_KNEE_CLIENTS,
@@ -66,7 +66,7 @@ def point(rows: list[dict[str, float]], warmup_s: float) -> dict[str, float]:
     """The figures of one static run's rows after the warm-up (request-weighted mRT)."""
     kept = [r for r in rows if r["time_s"] > warmup_s and r["completed_requests"] > 0]
     done = sum(r["completed_requests"] for r in kept)
-    span_s = (kept[-1]["time_s"] - kept[0]["time_s"] + 5.0) if kept else math.nan
+    span_s = (kept[-1]["time_s"] - kept[0]["time_s"] + INTERVAL_S) if kept else math.nan
     weighted = sum(r["mrt_s"] * r["completed_requests"] for r in kept)
     return {
         "mrt_s": weighted / done if done else math.nan,

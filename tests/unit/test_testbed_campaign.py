@@ -46,8 +46,16 @@ def test_plan_has_every_cell_of_the_issue():
     mimo = [r for r in runs if r.mode == "mimo"]
     assert len(siso) == 2 * 8 * 3 and len(mimo) == 2 * 3 * 2
     cells = {(r.controller, r.equations) for r in siso}
-    assert cells == set(campaign.SISO_CELLS)
-    assert {("hinf", "printed"), ("hinf", "code"), ("mcckf", "printed"), ("mcckf", "code")} <= cells
+    assert cells == {  # the issue's list, written out: not the constant plan() reads
+        ("kalman", "printed"),
+        ("hinf", "printed"),
+        ("hinf", "code"),
+        ("mcckf", "printed"),
+        ("mcckf", "code"),
+        ("last", "printed"),
+        ("adaptive", "printed"),
+        ("static", "printed"),
+    }
     assert {r.workload for r in runs} == {"wl1", "wl2"}
     # MIMO: code equations, except mcckf, which has no MIMO code form
     assert {(r.controller, r.equations) for r in mimo} == {

@@ -49,13 +49,12 @@ from pathlib import Path
 
 import numpy as np
 
-from viresad.lab.reproduction import EQUATIONS, Cell, markdown_tables, paper_params
+from viresad.lab.reproduction import EQUATIONS, WORKLOADS_RUN, Cell, markdown_tables, paper_params
 from viresad.lab.results import Summary, plot_summary, write_outputs
 from viresad.params import FilterParams
 
 from . import quiet
 
-WORKLOADS_RUN = ("wl1", "wl2")
 # (controller, equations) of the SISO table; kalman, last, adaptive, static: printed only
 SISO_CELLS = (
     ("kalman", "printed"),
