@@ -41,7 +41,7 @@ controller:
   max_drop: 0.5               # adaptive: a cap falls by at most this share of itself per interval
   equations: printed          # the filters' equations as printed in the paper, or as in the authors' code
   process_noise: window       # W(k) from the last `window` usage differences, or fixed: W = w0 at every interval
-  guard: off                  # probe: raise the cap of a domain pinned at it until usage stops following; off: the paper's filters exactly
+  guard: probe                # probe: raise the cap of a domain pinned at it until usage stops following; off: the paper's filters exactly
   guard_min_ratio: 0.65       # guard: usage / cap at or above this share can count as pinned (tracking the cap, or flat samples until r is learned)
   guard_margin: 0.05          # guard: usage >= (1 - margin) x cap is pinned; a probe is followed when usage rises by margin x the old cap
   guard_flat: 0.05            # guard: 1-s samples with a std-dev <= min(this, 0.002) x cap, two intervals running, count as pinned

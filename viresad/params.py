@@ -165,7 +165,7 @@ class FilterParams:
     )
     # --- the saturation guard (filters/guard.py), every filter ---
     guard: str = setting(
-        "off",
+        "probe",
         "probe: raise the cap of a domain pinned at it until usage stops following; off: the "
         "paper's filters exactly",
         choices=("probe", "off"),

@@ -31,7 +31,7 @@ SCRAPE_S = 1
 HTTP_TIMEOUT_S = 5
 # Series the demo host cannot have: its fake backend has no faults, no cgroup and only
 # valid samples (a labelled counter has no series before its first count), and its
-# saturation guard is off (the default).
+# saturation guard probes only a domain pinned at its cap, which the demo may not have.
 NOT_IN_DEMO = {
     "viresad_domain_guard_probing",
     "viresad_backend_errors_total",

@@ -256,11 +256,19 @@ def test_dry_run_writes_nothing(scenario):
 
 
 def test_guest_created_mid_run_is_controlled(scenario):
-    rows = window(scenario["rows"], scenario["late_created_t"], scenario["late_step_t"])
+    # up to 3 intervals before the step: the guest counts its 40 s on its own clock, so a
+    # window that ends at the step can see the step already (as in the step test)
+    rows = window(
+        scenario["rows"], scenario["late_created_t"], scenario["late_step_t"] - 3 * INTERVAL
+    )
     caps = [r["caps"]["late"] for r in rows if "late" in r.get("caps", {})]
     assert caps and caps[-1] > 0, caps
     u = mean_usage(rows[-2 * INTERVAL :], "late")
-    assert abs(caps[-1] * C - expected_cap(u) * C) <= TOL, (u, caps[-1])
+    # the lowest cap of the last two intervals: a saturation-guard probe (late sits at a_min,
+    # reading most of it, or drains the work owed since its boot) raises a cap for one
+    # interval; a cap held above usage / c for two would fail
+    last = min(caps[-2 * INTERVAL :])
+    assert abs(last * C - expected_cap(u) * C) <= TOL, (u, caps[-2 * INTERVAL :])
 
 
 def test_destroyed_guest_is_dropped(scenario):

@@ -96,6 +96,19 @@ def test_a_steady_demand_does_not_drift_up(filter_name, ratio):
     assert np.mean(steady > 45) <= 0.05, steady  # an occasional one-interval probe only
 
 
+@pytest.mark.parametrize("filter_name", FILTERS)
+def test_a_domain_pinned_at_a_min_is_found(filter_name):
+    """At a_min the cap cannot fall, so a pin there never tracks: 10 -> 30 % at r = 0.7
+    reads 14 of a cap of 20, whose paper cap 14 / 0.8 is a_min again, for good."""
+    off = closed_loop(filter_name, 0.7, pct=10.0, step_pct=30.0, guard="off")
+    assert max(off[STEP_AT + 2 :]) < 0.9 * 30, off[STEP_AT:]  # the trap at the floor
+    caps = closed_loop(filter_name, 0.7, pct=10.0, step_pct=30.0)
+    assert max(caps[STEP_AT : STEP_AT + 8]) >= 0.9 * 30, caps[STEP_AT:]
+    if filter_name != "hinf":  # hinf swings 20-80 at 30 % by itself (r = 1, guard off too)
+        assert min(caps[STEP_AT + 7 :]) >= 0.9 * 30, caps[STEP_AT:]
+    assert max(caps[10:STEP_AT]) == 20, caps[:STEP_AT]  # idle at the floor: never probed
+
+
 def test_guard_off_reproduces_the_trap():
     caps = closed_loop("mcckf", 0.8, guard="off")
     assert max(caps[STEP_AT + 5 :]) < 0.5 * 80  # stays far below the demand, for good

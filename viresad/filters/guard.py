@@ -1,5 +1,5 @@
-"""The saturation guard (`guard: probe`; off by default, docs/operating.md says why): no
-domain stays trapped below its demand.
+"""The saturation guard (`guard: probe`, the default; docs/operating.md): no domain stays
+trapped below its demand.
 
 The trap. A capped domain does not always read its full cap: a real host's pinned guest
 reads r x cap with r = 0.7-0.9 (scheduling granularity, steal time, accounting). With
@@ -25,13 +25,17 @@ trace has no cap that censored it, so the guard leaves replay as it was):
                 intervals running (no demand is that flat; a pinned domain is, where the
                 accounting is exact), at y >= t x cap: t = r - guard_margin once r is known
                 (the domain's own, else the host's median), guard_min_ratio before;
+              - the cap at a_min and y >= t x cap (t as above): there the filter cannot
+                lower the cap, so a pin never shows as tracking; a suspicion, probed only
+                outside the back-off (an idle domain, below t x a_min, never is);
               - the probe in flight was followed and usage still reads r x cap;
               - where the backend counts throttling (cgroup), only its throttled share
                 >= throttle_threshold: the counters say it, nothing is guessed.
 2. probe      a pinned domain, not backing off, with room below a_max gets
               a(k+1) >= guard_growth x cap(k) (geometric; caps.py bounds it at 100 x vCPUs).
 3. outcome    one interval later: usage followed the cap up (rose by at least
-              guard_margin x the old cap) -> it was pinned: r learns y / cap of the pinned interval
+              guard_margin x the old cap, and with a log-log slope >= FOLLOW_SLOPE on the
+              cap's rise) -> it was pinned: r learns y / cap of the pinned interval
               (a running mean), and a domain still pinned probes again; usage did not
               follow -> it was not pinned: no probe for BACKOFF_MIN intervals, doubling
               at each failed probe up to BACKOFF_MAX; only usage at the cap or throttling
@@ -76,6 +80,13 @@ TRACK_SLOPE = 0.5
 # cap of 50, xentop's resolution) in two intervals running. Five samples of a demand with
 # noise s have a std-dev below 0.1 s once in 3,000 intervals; twice running, once in 10^7.
 FLAT_ALONE = 0.002
+# Step 3's outcome: a probe is followed when log(usage rise) >= FOLLOW_SLOPE x log(cap rise).
+# A pin gives 1 (or less once the probe finds the demand); at a floor probe 20 -> 30 of a
+# steady 15 % guest, 1-s noise of 1 point (0.45 in the 5-s mean) fakes the needed 1.6 points
+# once in ~170 probes, where a rise of guard_margin x cap alone (1 point) did once in 17.
+FOLLOW_SLOPE = 0.25
+# Step 1's floor test: a cap within 2 % of a_min is at the floor (caps are whole percent).
+FLOOR_TOLERANCE = 1.02
 
 # The FilterParams fields the guard reads, one array each (bank.py's _PARAM_FIELDS takes them).
 PARAM_FIELDS = (
@@ -212,6 +223,10 @@ class Guard:
             rise = safe_cap / probe_cap
             followed = in_flight & (rise >= MIN_RISE)
             followed &= y >= probe_usage + margin * probe_cap
+            # and moved with the cap: log-log slope >= FOLLOW_SLOPE (a pinned domain's usage
+            # rises as its cap does, slope 1; a steady one's noise fakes a point, not that)
+            rose = np.log(np.maximum(y, 1e-9) / np.maximum(probe_usage, 1e-9))
+            followed &= rose >= FOLLOW_SLOPE * np.log(np.maximum(rise, 1e-9))
             pinned_reading = probe_usage / probe_cap
         failed = in_flight & ~followed
         if followed.any():
@@ -251,14 +266,17 @@ class Guard:
                 else np.nan_to_num(throttled, nan=0.0) >= par["throttle_threshold"]
             )
         at_cap = reading >= 1.0 - margin
+        # at a_min the filter cannot move the cap down, so a pin there never shows as
+        # tracking: reading like a pin at the floor is a suspicion, probed with the back-off
+        at_floor = known & (cap <= par["a_min"] * FLOOR_TOLERANCE) & (reading >= threshold)
         still = followed & (reading >= threshold)
         # where the backend counts throttling (cgroup), the counters say it: no guessing
         counted = False if throttled is None else np.isfinite(throttled)
-        guessed = ((flat & (reading >= threshold)) | tracking | at_cap | still) & ~counted
-        pinned = known & (guessed | throttling)
+        evidence = ((flat & (reading >= threshold)) | tracking | at_cap | still) & ~counted
+        pinned = known & (evidence | (at_floor & ~counted) | throttling)
         # what the saturated gauge shows: pinned beyond doubt (usage at the cap itself, at a
         # learned r, throttling, or a probe that usage followed), not merely suspected
-        sure = known & ((guessed & (np.isfinite(ratio) | at_cap)) | throttling | followed)
+        sure = known & ((evidence & (np.isfinite(ratio) | at_cap)) | throttling | followed)
         # usage at the cap itself or throttling cut a back-off short; weaker evidence waits
         urgent = known & ((at_cap & ~counted) | throttling | followed)
         return GuardStep(self, rows, known, pinned, followed, urgent, safe_cap, ratio, y, sure)
