@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import json
 import math
+import os
+import signal
 from dataclasses import asdict
 from pathlib import Path
 
@@ -112,10 +114,14 @@ def test_finished_runs_are_skipped_and_the_rest_pending(tmp_path):
     assert smoke not in campaign.pending(runs, tmp_path, 60.0)
 
 
-def test_max_runs_and_skip_count(tmp_path, capsys, monkeypatch):
+def fake_campaign(monkeypatch, tmp_path, max_runs, interrupt_at=None):
+    """campaign.main's arguments with execute faked (it writes a finished run's JSON; run
+    number `interrupt_at` gets SIGTERM first) and the machine quiet; the runs executed."""
     executed: list[Run] = []
 
     def fake_execute(run, out, duration_s, q, cpu_shares=None, calibration=None):
+        if len(executed) + 1 == interrupt_at:  # before the run's record is written
+            os.kill(os.getpid(), signal.SIGTERM)
         finish(out, run, summary(run.controller, 0.9), duration_s=duration_s)
         executed.append(run)
         return summary(run.controller, 0.9)
@@ -124,8 +130,12 @@ def test_max_runs_and_skip_count(tmp_path, capsys, monkeypatch):
     monkeypatch.setattr(campaign, "execute", fake_execute)
     monkeypatch.setattr(campaign, "wait_quiet", lambda wait_s, say: quiet_now)
     monkeypatch.setattr("viresad.lab.testbed.run.testbed_unavailable_reason", lambda: None)
-    args = ["--out", str(tmp_path), "--duration-s", "60", "--max-runs", "2"]
-    args += ["--calibration", str(tmp_path / "none.csv")]
+    args = ["--out", str(tmp_path), "--duration-s", "60", "--max-runs", str(max_runs)]
+    return [*args, "--calibration", str(tmp_path / "none.csv")], executed
+
+
+def test_max_runs_and_skip_count(tmp_path, capsys, monkeypatch):
+    args, executed = fake_campaign(monkeypatch, tmp_path, max_runs=2)
     assert campaign.main(args) == 0
     assert len(executed) == 2
     out = capsys.readouterr().out
@@ -133,6 +143,24 @@ def test_max_runs_and_skip_count(tmp_path, capsys, monkeypatch):
     assert campaign.main(args) == 0  # the second invocation skips those two
     assert executed[2:] == campaign.plan()[2:4]
     assert "(2 done before, skipped)" in capsys.readouterr().out
+
+
+def test_sigterm_stops_with_one_line_and_leaves_the_run_pending(tmp_path, capsys, monkeypatch):
+    """SIGTERM mid-run: one line, exit 143, the interrupted run still pending, the handler
+    that was there before restored."""
+    args, executed = fake_campaign(monkeypatch, tmp_path, max_runs=3, interrupt_at=2)
+    before = signal.getsignal(signal.SIGTERM)
+    assert campaign.main(args) == 143
+    assert signal.getsignal(signal.SIGTERM) is before
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[-1] == (
+        "interrupted (signal 15) during wl1 siso hinf seed 1: 1 of 3 runs finished; "
+        "the same command resumes"
+    )
+    assert "Traceback" not in "\n".join(lines)
+    plan = campaign.plan()
+    assert executed == plan[:1]
+    assert campaign.pending(plan, tmp_path, 60.0)[0] == plan[1]
 
 
 # ------------------------------------------------------------------ the quiet check

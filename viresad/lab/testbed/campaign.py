@@ -17,7 +17,8 @@ smoke test) and writes OUT/WL-MODE/CONTROLLER-EQUATIONS-seedN.{csv,json,png} thr
 viresad.lab.results.write_outputs; the JSON's summary then gets a `run` record (the plan
 entry, duration, set-up and tear-down times, failed requests, the quiet check, the commit,
 the calibration constants). A run whose JSON has that record for the same duration is done:
-a second invocation skips it (resume after an interruption). Before each run the machine is
+a second invocation skips it (resume after an interruption; SIGTERM or Ctrl-C stops the
+runner with one line and exit status 143 or 130). Before each run the machine is
 checked (viresad.lab.testbed.quiet), for up to `--wait-quiet-s`; a run started on a busy
 machine logs the warnings and keeps them in its JSON. The knee sweep the client scale comes
 from (`--calibration`) is checked the same way: a sweep made on a busy machine or with
@@ -472,7 +473,7 @@ def main(argv: list[str] | None = None) -> int:
         (out / "report.md").write_text(text, encoding="utf-8")
         say(text)
         return 0
-    from .run import testbed_unavailable_reason
+    from .run import Interrupted, signals_raise, testbed_unavailable_reason
 
     reason = testbed_unavailable_reason()
     if reason:
@@ -484,13 +485,29 @@ def main(argv: list[str] | None = None) -> int:
         f"{hms(estimate_s(len(todo), args.duration_s))}"
     )
     t_start = time.monotonic()
-    for k, run in enumerate(todo, 1):
-        q = wait_quiet(args.wait_quiet_s, say)
-        if not q.quiet:
-            say(f"  warning: {run.label()} starts on a busy machine: {'; '.join(q.warnings)}")
-        summary = execute(run, out, args.duration_s, q, args.cpu_shares, calibration)
-        elapsed = time.monotonic() - t_start
-        say(progress_line(k, len(todo), run, summary, elapsed, elapsed / k * (len(todo) - k)))
+    finished, run = 0, None
+    try:
+        # SIGTERM between runs too (while waiting for quiet, while writing the outputs)
+        with signals_raise():
+            for k, run in enumerate(todo, 1):
+                q = wait_quiet(args.wait_quiet_s, say)
+                if not q.quiet:
+                    warnings = "; ".join(q.warnings)
+                    say(f"  warning: {run.label()} starts on a busy machine: {warnings}")
+                summary = execute(run, out, args.duration_s, q, args.cpu_shares, calibration)
+                finished = k
+                elapsed = time.monotonic() - t_start
+                eta = elapsed / k * (len(todo) - k)
+                say(progress_line(k, len(todo), run, summary, elapsed, eta))
+    except (Interrupted, KeyboardInterrupt) as exc:
+        # run_testbed has stopped and removed everything; a run's JSON record is written
+        # last, so an interrupted run stays pending and the next invocation redoes it
+        where = f"during {run.label()}" if run is not None else "at the start"
+        say(
+            f"interrupted ({exc or 'Ctrl-C'}) {where}: {finished} of {len(todo)} runs "
+            "finished; the same command resumes"
+        )
+        return 143 if isinstance(exc, Interrupted) else 130
     return 0
 
 

@@ -157,7 +157,7 @@ def testbed_unavailable_reason(root: str = CGROUP_ROOT) -> str | None:
 
 
 @contextlib.contextmanager
-def _signals_raise() -> Iterator[None]:
+def signals_raise() -> Iterator[None]:
     """SIGTERM raises Interrupted in the main thread for the duration (SIGINT stays
     KeyboardInterrupt); the previous handlers come back afterwards."""
     if threading.current_thread() is not threading.main_thread():
@@ -441,7 +441,7 @@ def run_testbed(
     loop_thread: threading.Thread | None = None
     snaps: list[Snapshot] = []
     t0 = t_end = math.nan
-    with _signals_raise(), database(sizes, log=say) as data, managed_groups(cg) as created:
+    with signals_raise(), database(sizes, log=say) as data, managed_groups(cg) as created:
         result.group_dirs = created
         try:
             if cpu_shares is not None:
