@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import re
 import statistics
 import subprocess
 import sys
@@ -42,11 +41,7 @@ GOAL_INTERVALS = 14
 
 
 def config(guard: str) -> str:
-    text = (REPO / "config" / "host.yaml").read_text()
-    text, found = re.subn(r"(?m)^(  guard:) *\S+", rf"\1 {guard}", text, count=1)
-    if not found:
-        raise SystemExit("config/host.yaml has no `  guard:` line")
-    return text.replace("on_exit: leave", "on_exit: uncap")
+    return rx.host_config(guard=guard, on_exit="uncap")
 
 
 def run_one(h: rx.Host, guard: str, start_cap: int, intervals: int) -> list[dict]:

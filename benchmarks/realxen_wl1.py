@@ -45,10 +45,7 @@ def nominal(k: int, base: int, high: int) -> int:
 
 
 def config(filt: str) -> str:
-    text = (REPO / "config" / "host.yaml").read_text()
-    return text.replace("filter: mcckf ", f"filter: {filt} ").replace(
-        "on_exit: leave", "on_exit: uncap"
-    )
+    return rx.host_config(filter=filt, on_exit="uncap")
 
 
 def run_one(h: rx.Host, filt: str, base: int, high: int, lead_s: float) -> list[dict]:

@@ -20,6 +20,7 @@ import compileall
 import contextlib
 import json
 import os
+import re
 import shutil
 import signal
 import socket
@@ -52,6 +53,24 @@ class Result:
     rc: int
     stdout: str
     stderr: str
+
+
+def host_config(**settings: object) -> str:
+    """config/host.yaml with each `key: value` replaced (the first uncommented line that sets
+    the key, at any indentation; its comment kept): what a run here gives the daemon.
+    Values are written as YAML scalars: booleans lowercase, the rest as str() gives them."""
+    text = (REPO / "config" / "host.yaml").read_text()
+    for key, value in settings.items():
+        scalar = str(value).lower() if isinstance(value, bool) else str(value)
+        text, found = re.subn(
+            rf"(?m)^([ \t]*{re.escape(key)}:)[ \t]*[^\s#]+",
+            lambda m, v=scalar: f"{m.group(1)} {v}",
+            text,
+            count=1,
+        )
+        if not found:
+            raise HostError(f"config/host.yaml has no `{key}:` line to set")
+    return text
 
 
 def mem_available_kb() -> int:

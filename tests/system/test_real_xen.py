@@ -17,7 +17,6 @@ One boot per scheduler runs one scenario (the `scenario` fixture); the tests che
 from __future__ import annotations
 
 import os
-import re
 import sys
 import time
 
@@ -51,18 +50,8 @@ GUARD = os.environ.get("VIRESAD_REALXEN_GUARD", "")
 
 
 def config(dry_run: bool = False, on_exit: str = "restore") -> str:
-    text = (REPO / "config" / "host.yaml").read_text()
-    for old, new in (
-        ("exclude: []", "exclude: [excl]"),
-        ("dry_run: false", f"dry_run: {str(dry_run).lower()}"),
-        ("on_exit: leave", f"on_exit: {on_exit}"),
-    ):
-        assert old in text, f"config/host.yaml no longer has {old!r}"
-        text = text.replace(old, new)
-    if GUARD:
-        text, found = re.subn(r"(?m)^(  guard:) *\S+", rf"\1 {GUARD}", text, count=1)
-        assert found, "config/host.yaml no longer has the controller's guard"
-    return text
+    settings: dict[str, object] = {"exclude": "[excl]", "dry_run": dry_run, "on_exit": on_exit}
+    return rx.host_config(**settings, **({"guard": GUARD} if GUARD else {}))
 
 
 def expected_cap(usage: float) -> float:
