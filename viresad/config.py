@@ -26,7 +26,7 @@ from typing import Any
 import yaml
 
 from viresad import backends
-from viresad.declare import check, declaration, setting, shown
+from viresad.declare import check, declaration, one_line, setting, shown
 from viresad.files import NotRegularFile, open_regular
 from viresad.params import MAX_ALLOCATION_PCT, FilterParams, GroupSpec, group_params
 
@@ -741,10 +741,10 @@ def load(path: str | Path) -> Config:
     except yaml.MarkedYAMLError as exc:
         mark = exc.problem_mark or exc.context_mark
         where = f"{source}:{mark.line + 1}:{mark.column + 1}" if mark else source
-        what = _one_line(exc.problem or str(exc))
+        what = one_line(exc.problem or str(exc))
         raise ConfigError([f"{where}: not valid YAML: {what}"]) from None
     except yaml.YAMLError as exc:  # the reader's: a control character, with its position
-        raise ConfigError([f"{source}: not valid YAML: {_one_line(str(exc))}"]) from None
+        raise ConfigError([f"{source}: not valid YAML: {one_line(str(exc))}"]) from None
     except RecursionError:
         raise ConfigError([f"{source}: not valid YAML: nested too deeply"]) from None
     if data is None:
@@ -754,11 +754,7 @@ def load(path: str | Path) -> Config:
     except ConfigError as exc:
         raise ConfigError(problems + exc.problems) from None
     except Exception as exc:  # a validator bug: still one clear line, never a traceback
-        raise ConfigError([f"{source}: cannot validate: {_one_line(repr(exc))}"]) from exc
+        raise ConfigError([f"{source}: cannot validate: {one_line(repr(exc))}"]) from exc
     if problems:
         raise ConfigError(problems)
     return config
-
-
-def _one_line(text: str) -> str:
-    return " ".join(text.split())[:300]

@@ -146,6 +146,12 @@ def shown(value: Any, limit: int = 60) -> str:
     return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
+def one_line(what: object, limit: int = 300) -> str:
+    """An error's text (or an exception's) for a one-line problem: whitespace runs, newlines
+    included, as one space; at most `limit` characters."""
+    return " ".join(str(what).split())[:limit]
+
+
 def check(f: Field, value: Any) -> str | None:
     """What is wrong with `value` for the declared field `f`, or None when it is allowed."""
     d = declaration(f)

@@ -26,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
+from viresad.declare import one_line, shown
 from viresad.files import NotRegularFile, open_regular
 
 
@@ -95,6 +96,16 @@ class _GzipOwning(gzip.GzipFile):
             self._raw.close()
 
 
+def check_header(where: str, names: list[str]) -> None:
+    """The header (line 1) names every REQUIRED column, or TraceError says which not."""
+    missing = [c for c in REQUIRED if c not in names]
+    if missing:
+        raise TraceError(
+            f"{where}:1: missing column(s) {', '.join(missing)} "
+            f"(header is {shown(','.join(names), 80)}; expected time,domain,usage)"
+        )
+
+
 def read_trace(path: str | Path) -> Trace:
     path = Path(path)
     where = str(path)
@@ -107,6 +118,7 @@ def read_trace(path: str | Path) -> Trace:
     usage: list[float] = []
     extra: dict[str, list[float]] = {}
     last_time: dict[str, float] = {}
+    reader = None
     try:
         with fh:
             reader = csv.reader(fh)
@@ -117,12 +129,7 @@ def read_trace(path: str | Path) -> Trace:
                     f"{where}: empty file (expected header time,domain,usage)"
                 ) from None
             header = [h.strip() for h in header]
-            missing = [c for c in REQUIRED if c not in header]
-            if missing:
-                raise TraceError(
-                    f"{where}:1: missing column(s) {', '.join(missing)} "
-                    f"(header is {','.join(header)!r}; expected time,domain,usage)"
-                )
+            check_header(where, header)
             ti, di, ui = (header.index(c) for c in REQUIRED)
             extra = {c: [] for c in OPTIONAL if c in header}
             xi = {c: header.index(c) for c in extra}
@@ -161,10 +168,13 @@ def read_trace(path: str | Path) -> Trace:
                 times.append(t)
                 names.append(name)
                 usage.append(u)
-    except (UnicodeDecodeError, EOFError, csv.Error, zlib.error) as exc:
-        raise TraceError(f"{where}: not a readable CSV trace: {_one_line(exc)}") from exc
+    except csv.Error as exc:  # the parser knows the line (decoding errors are per chunk)
+        at = f"{where}:{reader.line_num}" if reader is not None and reader.line_num else where
+        raise TraceError(f"{at}: not a readable CSV trace: {one_line(exc)}") from exc
+    except (UnicodeDecodeError, EOFError, zlib.error) as exc:
+        raise TraceError(f"{where}: not a readable CSV trace: {one_line(exc)}") from exc
     except OSError as exc:  # gzip.BadGzipFile, or a read error
-        raise TraceError(f"{where}: cannot read: {_one_line(exc)}") from exc
+        raise TraceError(f"{where}: cannot read: {one_line(exc)}") from exc
     if not names:
         raise TraceError(f"{where}: no data rows after the header")
     opt = {c: np.asarray(v, dtype=float) for c, v in extra.items()}
@@ -186,10 +196,6 @@ def _optional(text: str, column: str, where: str, line: int) -> float:
     if not 0 <= value <= MAX_USAGE_PCT:
         raise TraceError(f"{where}:{line}: {column} {value:g} out of [0, {MAX_USAGE_PCT:g}]")
     return value
-
-
-def _one_line(exc: BaseException) -> str:
-    return " ".join(str(exc).split())[:300]
 
 
 def _number(text: str, column: str, where: str, line: int) -> float:

@@ -264,6 +264,16 @@ BAD_REPLAYS = [
         "--error-window must be",
     ),
     ("t.csv", b"time,domain,usage\n5,a,3\n", ["--p0", "1e300"], "--p0 must be"),
+    # NUL bytes: a line past csv's field limit (no newline: the whole file) says which line,
+    # and a header of them is shown cut, not whole
+    ("t.csv", b"\x00" * 200_000, [], "t.csv:1: not a readable CSV trace: field larger"),
+    (
+        "t.csv",
+        b"time,domain,usage\n5,a,3\n" + b"\x00" * 200_000 + b"\n10,a,4\n",
+        [],
+        "t.csv:3: not a readable CSV trace: field larger",
+    ),
+    ("t.csv", b"\x00" * 5_000 + b"\n5,a,3\n", [], "\\x00\\x00...; expected time,domain,usage)"),
 ]
 
 # accepted: a UTF-8 BOM (spreadsheets write one) and CRLF line ends

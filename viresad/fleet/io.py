@@ -15,7 +15,7 @@ import gzip
 import io
 import os
 import zlib
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -27,8 +27,9 @@ import pyarrow.dataset as ds
 import pyarrow.fs as pafs
 
 from viresad import trace as plain
+from viresad.declare import one_line
 from viresad.files import NotRegularFile, not_regular, open_regular
-from viresad.trace import OPTIONAL, REQUIRED, Trace, TraceError, read_trace
+from viresad.trace import OPTIONAL, REQUIRED, Trace, TraceError, check_header, read_trace
 
 EXACT_BYTES = 64 << 20  # a CSV this small has its problems told by the plain reader (lines)
 WHOLE_BYTES = 256 << 20  # auto: read an input this small at once (any row order)
@@ -107,11 +108,11 @@ def _url_fs(url: str) -> tuple[pafs.FileSystem, str]:
         try:
             import fsspec
         except ImportError:
-            raise TraceError(f"{url}: {_one_line(exc)} (fsspec may know the scheme)") from None
+            raise TraceError(f"{url}: {one_line(exc)} (fsspec may know the scheme)") from None
         try:
             fs, root = fsspec.core.url_to_fs(url)
         except (ValueError, ImportError, OSError) as err:  # unknown scheme, backend missing
-            raise TraceError(f"{url}: {_one_line(err)}") from None
+            raise TraceError(f"{url}: {one_line(err)}") from None
         return pafs.PyFileSystem(pafs.FSSpecHandler(fs)), root
 
 
@@ -234,13 +235,8 @@ def _header(path: Path) -> list[str]:
     return [h.strip() for h in first]
 
 
-def _columns(where: str, names: Sequence[str]) -> list[str]:
-    missing = [c for c in REQUIRED if c not in names]
-    if missing:
-        raise TraceError(
-            f"{where}:1: missing column(s) {', '.join(missing)} "
-            f"(header is {','.join(names)!r}; expected time,domain,usage)"
-        )
+def _columns(where: str, names: list[str]) -> list[str]:
+    check_header(where, names)
     return [c for c in (*REQUIRED, *OPTIONAL) if c in names]
 
 
@@ -251,10 +247,12 @@ def _csv_chunks(path: Path) -> Iterator[pa.RecordBatch]:
         header = _header(path)
     except OSError as exc:
         if isinstance(exc, gzip.BadGzipFile | EOFError):
-            raise TraceError(f"{where}: cannot read: {_one_line(exc)}") from exc
+            raise TraceError(f"{where}: cannot read: {one_line(exc)}") from exc
         raise TraceError(f"{where}: cannot open: {exc.strerror or exc}") from exc
-    except (UnicodeDecodeError, EOFError, csv.Error, zlib.error) as exc:
-        raise TraceError(f"{where}: not a readable CSV trace: {_one_line(exc)}") from exc
+    except csv.Error as exc:  # the header is line 1
+        raise TraceError(f"{where}:1: not a readable CSV trace: {one_line(exc)}") from exc
+    except (UnicodeDecodeError, EOFError, zlib.error) as exc:
+        raise TraceError(f"{where}: not a readable CSV trace: {one_line(exc)}") from exc
     wanted = _columns(where, header)
     # unique names for Arrow; a repeated name is read from its first column, as csv does
     seen: dict[str, int] = {}
@@ -311,7 +309,7 @@ def _parquet_chunks(path: Path | str, part: Path | str | None) -> Iterator[pa.Re
     except OSError as exc:
         raise TraceError(f"{where}: cannot open: {exc.strerror or exc}") from exc
     except (pa.ArrowInvalid, pa.ArrowTypeError) as exc:
-        raise TraceError(f"{where}: not a readable Parquet trace: {_one_line(exc)}") from exc
+        raise TraceError(f"{where}: not a readable Parquet trace: {one_line(exc)}") from exc
     wanted = _columns(where, dataset.schema.names)
     try:
         for batch in dataset.to_batches(columns=wanted, batch_size=1 << 20):
@@ -327,7 +325,7 @@ def _parquet_chunks(path: Path | str, part: Path | str | None) -> Iterator[pa.Re
                 arrays.append(col)
             yield pa.RecordBatch.from_arrays(arrays, names=wanted)
     except (pa.ArrowInvalid, pa.ArrowTypeError, pa.ArrowNotImplementedError) as exc:
-        raise TraceError(f"{where}: not a readable Parquet trace: {_one_line(exc)}") from exc
+        raise TraceError(f"{where}: not a readable Parquet trace: {one_line(exc)}") from exc
 
 
 class _Pending:
@@ -497,7 +495,7 @@ def _batches(
             yield _plain_batch(path)
             return
         what = "cannot read" if isinstance(exc, OSError) else "not a readable CSV trace"
-        raise TraceError(f"{where}: {what}: {_one_line(exc)}") from exc
+        raise TraceError(f"{where}: {what}: {one_line(exc)}") from exc
     if not produced:
         raise TraceError(f"{where}: no data rows after the header")
 
@@ -565,7 +563,3 @@ def _usage_problem(u: float) -> str:
     return (
         f"usage {u:g} above {plain.MAX_USAGE_PCT:g} (percent of one pCPU: 100 x 4096 vCPUs, + 10 %)"
     )
-
-
-def _one_line(exc: BaseException) -> str:
-    return " ".join(str(exc).split())[:300]
