@@ -72,3 +72,34 @@ def test_sampler_follows_the_think_model():
     assert isinstance(client("transition").sampler(rng), TransitionThink)
     with pytest.raises(ValueError, match="think_model"):
         client("lognormal")
+
+
+def test_a_client_that_outlives_its_cancel_still_ends_the_run(monkeypatch):
+    """3.11's asyncio.wait_for can swallow a cancellation arriving with the reply (a sweep
+    point hung so, 2026-12-24): such a client must stop at its next check, not run on."""
+    import asyncio
+
+    from viresad.lab.testbed import client as client_mod
+
+    swallowed: set[asyncio.Task] = set()
+
+    async def reply_races_the_cancel(host, port, path, timeout_s):
+        try:
+            await asyncio.sleep(0.2)  # think ~0: a client is inside a request at the cancel
+        except asyncio.CancelledError:
+            task = asyncio.current_task()
+            if task in swallowed:  # once per client, so that the old code fails, not hangs
+                raise
+            swallowed.add(task)  # as wait_for returning the reply instead of raising
+        return 200
+
+    monkeypatch.setattr(client_mod, "http_get", reply_races_the_cancel)
+    emulator = ClientEmulator("h", 1, lambda _t: 3, IDS, think_mean_s=1e-4, timeout_s=1.0)
+
+    async def main():
+        await asyncio.wait_for(emulator.run(stop=lambda: False, max_s=0.3), timeout=3)
+
+    asyncio.run(main())  # TimeoutError: a client ran on after the run's end
+    assert len(swallowed) == 3 and not emulator._tasks
+    # the run checks its end once a second: ~5 requests each, not a client running on
+    assert 3 <= len(emulator.requests) <= 30

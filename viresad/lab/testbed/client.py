@@ -303,7 +303,10 @@ async def http_get(host: str, port: int, path: str, timeout_s: float) -> int:
             return 0
 
     try:
-        return await asyncio.wait_for(go(), timeout_s)
+        # asyncio.timeout, not wait_for: 3.11's wait_for can swallow a cancellation that
+        # arrives as the reply does (the client then outlived its run; a sweep hung so)
+        async with asyncio.timeout(timeout_s):
+            return await go()
     except (TimeoutError, OSError):
         return 0
 
@@ -387,6 +390,9 @@ class ClientEmulator:
                 next_tick = self.t0 + math.floor(self.now() - self.t0) + 1.0
                 await asyncio.sleep(max(0.0, next_tick - self.now()))
         finally:
+            # a client that outlives its cancel (a library swallowing it) stops at its next
+            # check rather than running on, and the gather below waits for it
+            self._target_now = 0
             for task in self._tasks.values():
                 task.cancel()
             await asyncio.gather(*self._tasks.values(), return_exceptions=True)
