@@ -9,27 +9,17 @@ generated on first use), walks the RUBiS browsing mix with one client session
 utime + stime, 10-ms ticks) is read before and after every page. Prints, per page, the
 requests, the database's and the app's mean CPU milliseconds and the page's share of the
 database's time, then the mean per request. The figures are recorded in
-viresad/lab/testbed/README.md, "The database tier".
+viresad/lab/testbed/README.md, "The database tier". The walk is the calibration's speed probe
+(viresad.lab.testbed.calibration.probe).
 """
 
 from __future__ import annotations
 
 import argparse
-import collections
-import os
-import random
 import sys
 import time
 
-from viresad.lab.testbed import app as app_mod
-from viresad.lab.testbed.client import Session, TransitionTable
-from viresad.lab.testbed.db import PostgresCluster, Sizes, database, ids, prepare
-from viresad.lab.testbed.quiet import parse_proc_stat
-
-
-def cpu_s(pid: int) -> float:
-    with open(f"/proc/{pid}/stat", encoding="ascii") as fh:
-        return parse_proc_stat(fh.read())[1] / os.sysconf("SC_CLK_TCK")
+from viresad.lab.testbed import calibration as cal
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -37,36 +27,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--requests", type=int, default=4000)
     ap.add_argument("--seed", type=int, default=1)
     args = ap.parse_args(argv)
-    sizes = Sizes()
-    with database(sizes, log=print) as data:
-        cluster = PostgresCluster(data=data)
-        try:
-            cluster.start()
-            with cluster.connect() as conn:
-                prepare(conn)
-            conn = cluster.connect()
-            backend = conn.execute("SELECT pg_backend_pid()").fetchone()[0]
-            app = app_mod.make_app(lambda: conn)
-            session = Session(TransitionTable.packaged(), random.Random(args.seed), ids(sizes))
-            per: dict[str, list[float]] = collections.defaultdict(lambda: [0, 0.0, 0.0])
-            db0, t0 = cpu_s(backend), time.perf_counter()
-            for _ in range(args.requests):
-                state = session.next_state()
-                path, _, query = session.url(state).partition("?")
-                env = {"PATH_INFO": path, "QUERY_STRING": query, "REQUEST_METHOD": "GET"}
-                c0, p0 = cpu_s(backend), time.process_time()
-                app(env, lambda _status, _headers: None)
-                entry = per[state]
-                entry[0] += 1
-                entry[1] += cpu_s(backend) - c0
-                entry[2] += time.process_time() - p0
-            db_total = cpu_s(backend) - db0
-            conn.close()
-        finally:
-            cluster.cleanup()
+    per: dict[str, list[float]] = {}
+    t0 = time.perf_counter()
+    speed = cal.probe(args.requests, args.seed, per_page=per)
+    db_total = sum(db for _, db, _ in per.values())
     print(
         f"{args.requests} requests in {time.perf_counter() - t0:.1f} s: database "
-        f"{1000 * db_total / args.requests:.2f} ms of CPU per request"
+        f"{speed.db_ms:.2f} ms, app {speed.app_ms:.2f} ms of CPU per request"
     )
     for page, (n, db, own) in sorted(per.items(), key=lambda kv: -kv[1][1]):
         print(

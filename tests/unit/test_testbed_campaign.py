@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 
 from viresad.lab.results import Summary
-from viresad.lab.testbed import campaign, quiet
+from viresad.lab.testbed import calibration, campaign, quiet
 from viresad.lab.testbed.campaign import Run
 
 
@@ -114,24 +114,43 @@ def test_finished_runs_are_skipped_and_the_rest_pending(tmp_path):
     assert smoke not in campaign.pending(runs, tmp_path, 60.0)
 
 
-def fake_campaign(monkeypatch, tmp_path, max_runs, interrupt_at=None):
-    """campaign.main's arguments with execute faked (it writes a finished run's JSON; run
-    number `interrupt_at` gets SIGTERM first) and the machine quiet; the runs executed."""
-    executed: list[Run] = []
+def write_calibration(folder: Path, knee_clients: float, speed=None, made="2026-12-24") -> Path:
+    """A calibration folder as calibration.calibrate leaves it (machine.json; the sweep's
+    knee.csv with quiet points)."""
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "knee.csv").write_text("clients,mrt_s,cpu_shares,quiet\n600,0.1,,True\n")
+    calibration.Calibration(str(folder), knee_clients, "vm", speed, made).write()
+    return folder
 
-    def fake_execute(run, out, duration_s, q, cpu_shares=None, calibration=None):
+
+def fake_campaign(monkeypatch, tmp_path, max_runs, interrupt_at=None, probes=None):
+    """campaign.main's arguments with execute faked (it writes a finished run's JSON; run
+    number `interrupt_at` gets SIGTERM first), the machine quiet and a calibration of 945
+    clients (scale 0.7) made at 2.0/1.0 ms per request; `probes`, the speed probe's figures
+    in turn (else --no-probe). Returns the arguments and the (run, calibration, speed) of
+    each run executed."""
+    executed: list[tuple[Run, calibration.Calibration, calibration.Speed | None]] = []
+
+    def fake_execute(run, out, duration_s, q, cal, speed=None, cpu_shares=None):
         if len(executed) + 1 == interrupt_at:  # before the run's record is written
             os.kill(os.getpid(), signal.SIGTERM)
         finish(out, run, summary(run.controller, 0.9), duration_s=duration_s)
-        executed.append(run)
+        executed.append((run, cal, speed))
         return summary(run.controller, 0.9)
 
     quiet_now = quiet.Quiet((0.1, 0.1, 0.1), 0.0, {0: 1.0, 1: 1.0}, (), (), 3.0)
     monkeypatch.setattr(campaign, "execute", fake_execute)
     monkeypatch.setattr(campaign, "wait_quiet", lambda wait_s, say: quiet_now)
     monkeypatch.setattr("viresad.lab.testbed.run.testbed_unavailable_reason", lambda: None)
-    args = ["--out", str(tmp_path), "--duration-s", "60", "--max-runs", str(max_runs)]
-    return [*args, "--calibration", str(tmp_path / "none.csv")], executed
+    cal = write_calibration(tmp_path / "cal", 945.0, calibration.Speed(2.0, 1.0))
+    args = ["--out", str(tmp_path / "out"), "--duration-s", "60", "--max-runs", str(max_runs)]
+    args += ["--calibration", str(cal)]
+    if probes is None:
+        args.append("--no-probe")
+    else:
+        figures = iter(probes)
+        monkeypatch.setattr(calibration, "probe", lambda: calibration.Speed(*next(figures)))
+    return args, executed
 
 
 def test_max_runs_and_skip_count(tmp_path, capsys, monkeypatch):
@@ -140,9 +159,25 @@ def test_max_runs_and_skip_count(tmp_path, capsys, monkeypatch):
     assert len(executed) == 2
     out = capsys.readouterr().out
     assert "[2/2] wl1 siso hinf seed 1" in out and "ETA" in out
+    assert "knee 945 clients, scale 0.700" in out
     assert campaign.main(args) == 0  # the second invocation skips those two
-    assert executed[2:] == campaign.plan()[2:4]
+    assert [run for run, _, _ in executed[2:]] == campaign.plan()[2:4]
     assert "(2 done before, skipped)" in capsys.readouterr().out
+    assert {cal.scale for _, cal, _ in executed} == {0.7}
+
+
+def test_each_run_is_probed_and_a_moved_speed_is_warned(tmp_path, capsys, monkeypatch):
+    """The probe before each run goes to its record; a run on a machine slower than the
+    calibration's (db 2.9 against 2.0 ms) is named."""
+    probes = [(2.1, 1.02), (2.9, 1.0), (1.9, 0.97)]
+    args, executed = fake_campaign(monkeypatch, tmp_path, max_runs=3, probes=probes)
+    assert campaign.main(args) == 0
+    assert [speed.db_ms for _, _, speed in executed] == [2.1, 2.9, 1.9]
+    out = capsys.readouterr().out
+    assert "this machine: db 2.10 ms, app 1.02 ms per request" in out
+    moved = [ln for ln in out.splitlines() if "speed moved" in ln]
+    assert len(moved) == 1 and "wl1 siso hinf seed 1" in moved[0]
+    assert "the calibration's db 2.00 ms, app 1.00 ms per request" in moved[0]
 
 
 def test_sigterm_stops_with_one_line_and_leaves_the_run_pending(tmp_path, capsys, monkeypatch):
@@ -159,8 +194,8 @@ def test_sigterm_stops_with_one_line_and_leaves_the_run_pending(tmp_path, capsys
     )
     assert "Traceback" not in "\n".join(lines)
     plan = campaign.plan()
-    assert executed == plan[:1]
-    assert campaign.pending(plan, tmp_path, 60.0)[0] == plan[1]
+    assert [run for run, _, _ in executed] == plan[:1]
+    assert campaign.pending(plan, tmp_path / "out", 60.0)[0] == plan[1]
 
 
 # ------------------------------------------------------------------ the quiet check
@@ -251,11 +286,104 @@ def test_report_step_writes_the_markdown(tmp_path, capsys):
 
 def test_calibration_warning(tmp_path):
     path = tmp_path / "knee.csv"
-    assert "no calibration sweep" in campaign.calibration_warning(path, 1000)
+    assert "no calibration sweep" in campaign.calibration_warning(tmp_path)
     head = "clients,mrt_s,cpu_shares,quiet\n"
     path.write_text(head + "600,0.02,,True\n800,0.6,,True\n", encoding="utf-8")
-    assert campaign.calibration_warning(path, 750) is None
+    assert campaign.calibration_warning(tmp_path) is None
     path.write_text(head + "600,0.02,16384,True\n800,0.6,16384,False\n", encoding="utf-8")
-    text = campaign.calibration_warning(path, 750)
+    text = campaign.calibration_warning(tmp_path)
     assert "1 of 2 points on a busy machine, cpu.shares 16384" in text
-    assert "KNEE_CLIENTS = 750" in text
+
+
+# ------------------------------------------------------------------ calibration
+
+
+def test_speed_matches_within_the_tolerance():
+    base = calibration.Speed(2.0, 1.0)
+    assert calibration.Speed(2.2, 0.9).matches(base)  # 10 % each
+    assert not calibration.Speed(2.9, 1.0).matches(base)  # the two machines of the docstring
+    assert not calibration.Speed(2.0, 1.2).matches(base)
+    assert not calibration.Speed(math.nan, math.nan).matches(base)  # no probe: never
+
+
+def test_read_find_and_the_knee_of_a_sweep(tmp_path):
+    fast = calibration.Speed(1.44, 0.5)
+    slow = calibration.Speed(2.9, 0.55)
+    write_calibration(tmp_path / "a", 1200.0, fast, "2026-12-18")
+    write_calibration(tmp_path / "b", 900.0, slow, "2026-12-24T10")
+    write_calibration(tmp_path / "c", 905.0, slow, "2026-12-24T11")  # newer, same machine
+    write_calibration(tmp_path / "d", 999.0, None, "2026-12-25")  # no probe: never found
+    assert calibration.find(tmp_path, calibration.Speed(2.8, 0.56)).folder == str(tmp_path / "c")
+    assert calibration.find(tmp_path, calibration.Speed(1.5, 0.5)).knee_clients == 1200.0
+    assert calibration.find(tmp_path, calibration.Speed(5.0, 0.5)) is None
+    old = tmp_path / "old"  # a sweep before machine.json: the knee from knee.csv
+    old.mkdir()
+    head = "clients,mrt_s,started\n"
+    (old / "knee.csv").write_text(head + "1100,0.1,t1\n1200,0.4,t2\n1300,1.4,t3\n")
+    cal = calibration.read(old)
+    assert cal.knee_clients == pytest.approx(1210.0) and cal.speed is None and cal.made == "t1"
+    (old / "knee.csv").write_text(head + "1100,0.1,t1\n")
+    with pytest.raises(ValueError, match="no knee"):
+        calibration.read(old)
+
+
+def test_choose_calibration_sweeps_when_none_fits(tmp_path, monkeypatch):
+    said: list[str] = []
+    write_calibration(tmp_path / "a", 1200.0, calibration.Speed(1.44, 0.5))
+    made = []
+
+    def fake_calibrate(folder, say):
+        made.append(folder)
+        return calibration.Calibration(str(folder), 880.0)
+
+    monkeypatch.setattr(calibration, "calibrate", fake_calibrate)
+    here = calibration.Speed(2.9, 0.55)
+    cal = campaign.choose_calibration(None, tmp_path, here, said.append)
+    assert cal.knee_clients == 880.0 and made[0].parent == tmp_path
+    assert "no calibration under" in said[0] and "db 2.90 ms" in said[0]
+    # given explicitly, a calibration of another machine is used, with a warning
+    cal = campaign.choose_calibration(str(tmp_path / "a"), tmp_path, here, said.append)
+    assert cal.knee_clients == 1200.0 and "is not the calibration's" in said[-1]
+
+
+def test_report_names_each_runs_calibration(tmp_path):
+    runs = campaign.plan(seeds=2, mimo_seeds=0)[:2]
+    speed = {"db_ms": 2.9, "app_ms": 0.55}
+    finish(tmp_path, runs[0], summary("kalman", 0.9), knee_clients=1200, machine="A")
+    finish(
+        tmp_path,
+        runs[1],
+        summary("hinf", 0.9),
+        knee_clients=880,
+        machine="B",
+        calibration="cal/b",
+        speed=speed,
+        speed_matches=False,
+    )
+    text = campaign.report(campaign.plan(seeds=2, mimo_seeds=0), tmp_path, 250.0)
+    assert (
+        "| docs/testbed/calibration (before machine.json) | 1200 | 0.889 | 1 | - | - | A |" in text
+    )
+    assert "| cal/b | 880 | 0.652 | 1 | 2.90-2.90 | 0.55-0.55 | B |" in text
+    assert "did not match their calibration's: wl1 siso hinf seed 1." in text
+
+
+def test_calibrate_writes_machine_json_and_refuses_a_moving_machine(tmp_path, monkeypatch):
+    def fake_sweep(out, clients, say, **_):
+        points = [
+            {"clients": n, "mrt_s": m, "started": f"t{n}"} for n, m in ((800, 0.2), (900, 0.8))
+        ]
+        out.mkdir(parents=True, exist_ok=True)
+        return points
+
+    monkeypatch.setattr(calibration, "sweep", fake_sweep)
+    monkeypatch.setattr(calibration, "plot", lambda *a: True)
+    probes = iter([(2.9, 0.55), (3.0, 0.56), (2.9, 0.55), (4.0, 0.56)])
+    monkeypatch.setattr(calibration, "probe", lambda: calibration.Speed(*next(probes)))
+    cal = calibration.calibrate(tmp_path / "c", say=lambda _m: None)
+    assert cal.knee_clients == pytest.approx(850.0) and cal.made == "t800"
+    again = calibration.read(tmp_path / "c")
+    assert again == cal and again.speed == calibration.Speed(2.9, 0.55)
+    with pytest.raises(ValueError, match="speed moved during the sweep"):
+        calibration.calibrate(tmp_path / "d", say=lambda _m: None)
+    assert not (tmp_path / "d" / "machine.json").exists()

@@ -150,7 +150,8 @@ def write_outputs(
     plot(out / f"{controller}.png", controller, runs, title)
 
 
-def _pyplot() -> ModuleType | None:
+def pyplot() -> ModuleType | None:
+    """matplotlib's pyplot on the Agg backend, None without matplotlib (the `plot` extra)."""
     try:
         import matplotlib
 
@@ -159,6 +160,17 @@ def _pyplot() -> ModuleType | None:
     except ImportError:
         return None
     return plt
+
+
+def save_figure(fig: Any, path: Path, title: str | None = None) -> None:
+    """The suptitle, the layout, the PNG (90 dpi), the figure closed."""
+    plt = pyplot()
+    if title is not None:
+        fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    if plt is not None:
+        plt.close(fig)
 
 
 def _shade_steps(ax: Any, t: np.ndarray, clients: np.ndarray) -> None:
@@ -180,7 +192,7 @@ def plot(path: Path, controller: str, runs: list[list[dict[str, float]]], title:
     paper's Figs. 7-12: every run drawn as the median and its min-max band; the +500-client
     phases shaded; saturated intervals (a tier at its cap) marked. Needs the optional
     `plot` extra (matplotlib); returns False without it."""
-    plt = _pyplot()
+    plt = pyplot()
     if plt is None:
         return False
     t = _column(runs, "interval")[0]
@@ -237,7 +249,7 @@ def plot(path: Path, controller: str, runs: list[list[dict[str, float]]], title:
 def plot_summary(path: Path, tables: dict[str, dict[str, list[Summary]]], title: str) -> bool:
     """Fig. 13: average mRT and SLO obedience per controller, one bar per table (e.g. SISO
     and MIMO), mean over runs with the std as the error bar."""
-    plt = _pyplot()
+    plt = pyplot()
     if plt is None:
         return False
     names = list(dict.fromkeys(c for table in tables.values() for c in table))
@@ -257,10 +269,7 @@ def plot_summary(path: Path, tables: dict[str, dict[str, list[Summary]]], title:
     for ax in axes:
         ax.set_xticks(x, names, rotation=20)
     axes[1].legend(loc="center left", bbox_to_anchor=(1.0, 0.5), frameon=False)
-    fig.suptitle(title)
-    fig.tight_layout()
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
+    save_figure(fig, path, title)
     return True
 
 
@@ -276,7 +285,7 @@ def plot_curves(
 ) -> bool:
     """One line per label through (x, values over runs): mean, with the min-max band (the
     parameter studies, Figs. 3, 5, 6 and the theta/sigma figure)."""
-    plt = _pyplot()
+    plt = pyplot()
     if plt is None:
         return False
     fig, ax = plt.subplots(figsize=(7.5, 4.2))
@@ -295,7 +304,5 @@ def plot_curves(
         ax.set_xscale("log")
     ax.set(xlabel=xlabel, ylabel=ylabel, title=title)
     ax.legend(loc="center left", bbox_to_anchor=(1.0, 0.5), frameon=False)
-    fig.tight_layout()
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
+    save_figure(fig, path)
     return True

@@ -39,8 +39,6 @@ import csv
 import itertools
 import json
 import math
-import os
-import platform
 import subprocess
 import sys
 import time
@@ -54,7 +52,8 @@ from viresad.lab.reproduction import EQUATIONS, WORKLOADS_RUN, Cell, markdown_ta
 from viresad.lab.results import Summary, plot_summary, write_outputs
 from viresad.params import FilterParams
 
-from . import quiet
+from . import calibration, quiet
+from .run import PAPER_KNEE_CLIENTS
 
 # (controller, equations) of the SISO table; kalman, last, adaptive, static: printed only
 SISO_CELLS = (
@@ -136,10 +135,10 @@ def plan(seeds: int = 3, mimo_seeds: int = 2) -> list[Run]:
     return runs
 
 
-def calibration_warning(path: Path, knee_clients: float) -> str | None:
-    """Why the declared knee may not hold for a campaign on this machine: the sweep's CSV
-    (benchmarks/testbed_knee.py) missing, made on a busy machine or with raised
-    cpu.shares; None when every point was quiet."""
+def calibration_warning(folder: Path) -> str | None:
+    """Why the calibration's knee may not hold: its sweep (knee.csv) missing, or made on a
+    busy machine or with raised cpu.shares; None when every point was quiet."""
+    path = folder / "knee.csv"
     try:
         with open(path, newline="", encoding="utf-8") as fh:
             points = list(csv.DictReader(fh))
@@ -150,12 +149,32 @@ def calibration_warning(path: Path, knee_clients: float) -> str | None:
     if not busy and not shares:
         return None
     return (
-        f"KNEE_CLIENTS = {knee_clients:g} comes from a sweep ({path}) with {busy} of "
-        f"{len(points)} points on a busy machine"
+        f"the knee comes from a sweep ({path}) with {busy} of {len(points)} points on a busy "
+        "machine"
         + (f", cpu.shares {', '.join(shares)}" if shares else "")
-        + ": re-run benchmarks/testbed_knee.py on the quiet machine and set KNEE_CLIENTS "
-        "(viresad/lab/testbed/run.py) before the campaign"
+        + ": re-run benchmarks/testbed_knee.py on the quiet machine"
     )
+
+
+def choose_calibration(
+    given: str | None, root: Path, speed: calibration.Speed, say: Callable[[str], None]
+) -> calibration.Calibration:
+    """`given` (a calibration folder) if any; else the newest under `root` made on a machine
+    of this speed; else a new one, swept now into root/DATE-TIME (~15 min)."""
+    if given:
+        cal = calibration.read(Path(given))
+        if cal.speed is not None and not speed.matches(cal.speed):
+            say(
+                f"warning: this machine ({speed.text()}) is not the calibration's "
+                f"({cal.speed.text()}, {cal.folder})"
+            )
+        return cal
+    found = calibration.find(root, speed)
+    if found is not None:
+        return found
+    folder = root / time.strftime("%Y-%m-%d-%H%M")
+    say(f"no calibration under {root} for this machine ({speed.text()}): sweeping into {folder}")
+    return calibration.calibrate(folder, say=say)
 
 
 def run_record(path: Path) -> dict[str, object] | None:
@@ -278,6 +297,50 @@ def spread_lines(
     return lines
 
 
+def calibration_lines(records: Sequence[tuple[Run, dict[str, object]]]) -> list[str]:
+    """Which calibration (the machine's knee) each run's clients came from, with the speed
+    probes of its runs; runs whose probe did not match their calibration's, by name."""
+    groups: dict[tuple[str, float, str], list[tuple[Run, dict[str, object]]]] = {}
+    for run, rec in records:
+        key = (
+            str(rec.get("calibration") or "docs/testbed/calibration (before machine.json)"),
+            float(rec.get("knee_clients") or math.nan),  # type: ignore[arg-type]
+            str(rec.get("machine", "?")),
+        )
+        groups.setdefault(key, []).append((run, rec))
+    if not groups:
+        return []
+    lines = [
+        "Calibrations (the knee of the machine each run was made on; clients = the paper's x "
+        "knee / 1,350):",
+        "",
+        "| calibration | knee | scale | runs | db ms/request | app ms/request | machine |",
+        "|---|---:|---:|---:|---|---|---|",
+    ]
+    moved = []
+    for (folder, knee_clients, where), members in groups.items():
+        speeds = [rec["speed"] for _, rec in members if isinstance(rec.get("speed"), dict)]
+        db = [float(sp["db_ms"]) for sp in speeds]  # type: ignore[index]
+        app = [float(sp["app_ms"]) for sp in speeds]  # type: ignore[index]
+        lines.append(
+            f"| {folder} | {knee_clients:.0f} | {knee_clients / PAPER_KNEE_CLIENTS:.3f} | "
+            f"{len(members)} | "
+            f"{_span(db)} | {_span(app)} | {where} |"
+        )
+        moved += [run.label() for run, rec in members if rec.get("speed_matches") is False]
+    lines.append("")
+    if moved:
+        lines += [
+            f"Runs whose speed probe did not match their calibration's: {', '.join(moved)}.",
+            "",
+        ]
+    return lines
+
+
+def _span(values: Sequence[float]) -> str:
+    return f"{min(values):.2f}-{max(values):.2f}" if values else "-"
+
+
 def report(runs: Sequence[Run], out: Path, duration_s: float) -> str:
     """The campaign's report (module docstring) as Markdown; also the Fig. 13 bars."""
     cells, records = collect(runs, out, duration_s)
@@ -299,6 +362,7 @@ def report(runs: Sequence[Run], out: Path, duration_s: float) -> str:
             f"last {max(str(rec.get('started')) for _, rec in records)}.",
             "",
         ]
+    lines += calibration_lines(records)
     lines += [markdown_tables(cells), *spread_lines(cells)]
     lines += [f"Runs started on a busy machine: {len(busy)} of {len(records)}.", ""]
     for run, rec in busy:
@@ -342,18 +406,6 @@ def _commit() -> str:
     return rev + ("+dirty" if dirty else "")
 
 
-def _machine() -> str:
-    model = ""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return f"{platform.node()}, {os.cpu_count()} CPUs {model}, {platform.platform()}"
-
-
 def wait_quiet(wait_s: float, say: Callable[[str], None]) -> quiet.Quiet:
     """Check until quiet or `wait_s` has passed; the last check."""
     deadline = time.monotonic() + wait_s
@@ -370,12 +422,14 @@ def execute(
     out: Path,
     duration_s: float,
     q: quiet.Quiet,
+    cal: calibration.Calibration,
+    speed: calibration.Speed | None = None,
     cpu_shares: int | None = None,
-    calibration: str | None = None,
 ) -> Summary:
-    """One run: the testbed, its outputs, then its `run` record in the JSON (last, so an
-    interruption before it leaves the run pending)."""
-    from .run import DEFAULT_SCALE, KNEE_CLIENTS, RENDER_CPU_MS, run_testbed
+    """One run at the calibration's scale: the testbed, its outputs, then its `run` record
+    in the JSON (last, so an interruption before it leaves the run pending). `speed`: the
+    probe made before it."""
+    from .run import RENDER_CPU_MS, run_testbed
 
     started = time.strftime("%Y-%m-%dT%H:%M:%S%z")
     t0 = time.monotonic()
@@ -385,6 +439,7 @@ def execute(
         run.seed,
         run.params(),
         duration_s=duration_s,
+        scale=cal.scale,
         cpu_shares=cpu_shares,
         mimo=run.mode == "mimo",
     )
@@ -405,13 +460,16 @@ def execute(
         "pinned": res.pinned,
         "cpu_shares": cpu_shares,
         "db_prepare": res.db_prepare,
-        "scale": DEFAULT_SCALE,
-        "knee_clients": KNEE_CLIENTS,
+        "scale": cal.scale,
+        "knee_clients": cal.knee_clients,
+        "calibration": cal.folder,
+        "speed": asdict(speed) if speed is not None else None,
+        "speed_matches": None if speed is None or cal.speed is None else speed.matches(cal.speed),
         "render_cpu_ms": RENDER_CPU_MS,
-        "calibration_warning": calibration,
+        "calibration_warning": calibration_warning(Path(cal.folder)),
         "quiet": q.record(),
         "commit": _commit(),
-        "machine": _machine(),
+        "machine": calibration.machine(),
     }
     tmp = path.with_suffix(".tmp")
     tmp.write_text(json.dumps(data, indent=2) + "\n", encoding="utf-8")
@@ -437,8 +495,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--max-runs", type=int, default=None, help="stop after N runs (smoke)")
     ap.add_argument(
         "--calibration",
-        default="docs/testbed/calibration/knee.csv",
-        help="the knee sweep's CSV (checked: was it made on a quiet machine?)",
+        default=None,
+        help="a calibration folder (knee.csv, machine.json); default: the newest under "
+        "--calibrations made on a machine of this one's speed, else a new sweep there",
+    )
+    ap.add_argument("--calibrations", default="docs/testbed/calibration")
+    ap.add_argument(
+        "--no-probe", action="store_true", help="no speed probe before each run (smoke tests)"
     )
     ap.add_argument("--dry-run", action="store_true", help="list the plan and its duration")
     ap.add_argument("--report", action="store_true", help="aggregate into OUT/report.md")
@@ -452,11 +515,6 @@ def main(argv: list[str] | None = None) -> int:
     def say(msg: str) -> None:
         print(msg, flush=True)
 
-    from .run import KNEE_CLIENTS
-
-    calibration = calibration_warning(Path(args.calibration), KNEE_CLIENTS)
-    if calibration and not args.report:
-        say(f"warning: {calibration}")
     if args.dry_run:
         for run in runs:
             mark = "todo" if run in todo else "done" if is_done(run, out, args.duration_s) else ""
@@ -480,21 +538,44 @@ def main(argv: list[str] | None = None) -> int:
         say(f"testbed unavailable: {reason}")
         return 2
     skipped = len(runs) - len(pending(runs, out, args.duration_s))
-    say(
-        f"{len(todo)} runs to go ({skipped} done before, skipped): about "
-        f"{hms(estimate_s(len(todo), args.duration_s))}"
-    )
     t_start = time.monotonic()
     finished, run = 0, None
     try:
-        # SIGTERM between runs too (while waiting for quiet, while writing the outputs)
+        # SIGTERM between runs too (while waiting for quiet, probing, writing the outputs)
         with signals_raise():
+            speed = None if args.no_probe else calibration.probe()
+            if speed is not None:
+                say(f"this machine: {speed.text()}")
+            cal = choose_calibration(
+                args.calibration,
+                Path(args.calibrations),
+                speed or calibration.Speed(math.nan, math.nan),
+                say,
+            )
+            say(
+                f"calibration {cal.folder}: knee {cal.knee_clients:.0f} clients, scale "
+                f"{cal.scale:.3f}" + (f" ({cal.speed.text()})" if cal.speed else "")
+            )
+            warning = calibration_warning(Path(cal.folder))
+            if warning:
+                say(f"warning: {warning}")
+            say(
+                f"{len(todo)} runs to go ({skipped} done before, skipped): about "
+                f"{hms(estimate_s(len(todo), args.duration_s))}"
+            )
             for k, run in enumerate(todo, 1):
                 q = wait_quiet(args.wait_quiet_s, say)
                 if not q.quiet:
                     warnings = "; ".join(q.warnings)
                     say(f"  warning: {run.label()} starts on a busy machine: {warnings}")
-                summary = execute(run, out, args.duration_s, q, args.cpu_shares, calibration)
+                if k > 1 and not args.no_probe:  # the first run's probe is the one above
+                    speed = calibration.probe()
+                if speed is not None and cal.speed is not None and not speed.matches(cal.speed):
+                    say(
+                        f"  warning: {run.label()}: this machine's speed moved ({speed.text()}; "
+                        f"the calibration's {cal.speed.text()})"
+                    )
+                summary = execute(run, out, args.duration_s, q, cal, speed, args.cpu_shares)
                 finished = k
                 elapsed = time.monotonic() - t_start
                 eta = elapsed / k * (len(todo) - k)

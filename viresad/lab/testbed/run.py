@@ -84,6 +84,8 @@ CGROUP_ROOT = "/sys/fs/cgroup"
 # so the base load and the +500 phases sit where the paper's sit relative to its knee
 # (700 / 1,350 = 0.52 and 1,200 / 1,350 = 0.89 of it).
 PAPER_KNEE_CLIENTS = 1350
+# The default for a single run (the CI test, `viresad experiment --backend cgroup`); the
+# campaign takes the knee of the machine it runs on (calibration.py).
 KNEE_CLIENTS = 1200  # measured 1,209, quiet machine (docs/testbed/calibration/knee.csv, 2026-12-18)
 DEFAULT_SCALE = KNEE_CLIENTS / PAPER_KNEE_CLIENTS
 # CPU per page of the web tier (app.py, "Render cost"), chosen with the database's volume
