@@ -387,3 +387,13 @@ def test_calibrate_writes_machine_json_and_refuses_a_moving_machine(tmp_path, mo
     with pytest.raises(ValueError, match="speed moved during the sweep"):
         calibration.calibrate(tmp_path / "d", say=lambda _m: None)
     assert not (tmp_path / "d" / "machine.json").exists()
+
+
+def test_the_sweep_stops_two_counts_past_the_knee():
+    pts = [{"clients": n, "mrt_s": m} for n, m in ((500, 0.03), (600, 0.2), (700, 0.9))]
+    assert not calibration.past_knee(pts, 700)  # one count past: the knee may still move
+    pts.append({"clients": 800, "mrt_s": 1.6})
+    assert calibration.past_knee(pts, 800)
+    assert not calibration.past_knee(pts, 700)
+    overloaded = [{"clients": n, "mrt_s": 2.0} for n in (500, 600, 700)]
+    assert not calibration.past_knee(overloaded, 700)  # no count met the SLO: go on, or widen

@@ -17,7 +17,6 @@ the bound of this approach). `mimo=True` estimates web and db jointly as one MIM
 from __future__ import annotations
 
 import csv
-import itertools
 import math
 import threading
 from collections.abc import Callable, Sequence
@@ -33,10 +32,10 @@ from viresad.filters.bank import BankStep
 from viresad.lab.plant import PlantBackend, PlantConfig
 from viresad.lab.results import (
     INTERVAL_S,
-    SLO_S,
     TIERS,
     Summary,
     format_table,
+    knee,
     plot_curves,
     plot_summary,
     summarize,
@@ -188,10 +187,7 @@ def knee_clients(
         rec = plant.record[60:]  # past the start-up
         done = sum(s.completed for s in rec)
         curve.append((n, sum(s.completed * s.rt_s for s in rec) / done))
-    for (n0, m0), (n1, m1) in itertools.pairwise(curve):
-        if m0 <= SLO_S < m1:
-            return n0 + (SLO_S - m0) / (m1 - m0) * (n1 - n0), curve
-    return float("nan"), curve
+    return knee(curve), curve
 
 
 # --- the command: tables, MIMO, parameter sweeps ---------------------------------------

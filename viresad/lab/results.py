@@ -25,9 +25,10 @@ and band, see `plot`); `plot_summary` draws the Fig. 13-style bars.
 from __future__ import annotations
 
 import csv
+import itertools
 import json
 import math
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from types import ModuleType
@@ -148,6 +149,15 @@ def write_outputs(
         json.dumps([asdict(s) for s in summaries], indent=2) + "\n", encoding="utf-8"
     )
     plot(out / f"{controller}.png", controller, runs, title)
+
+
+def knee(curve: Sequence[tuple[float, float]], level_s: float = SLO_S) -> float:
+    """Fig. 3's knee: the clients where mRT first crosses `level_s`, linear between the
+    (clients, mRT) points around it; nan if it never does."""
+    for (n0, m0), (n1, m1) in itertools.pairwise(sorted(curve)):
+        if m0 <= level_s < m1:
+            return n0 + (level_s - m0) / (m1 - m0) * (n1 - n0)
+    return math.nan
 
 
 def pyplot() -> ModuleType | None:

@@ -21,7 +21,6 @@ and `machine.json` (the machine, the speed probe made with the sweep, the knee, 
 from __future__ import annotations
 
 import csv
-import itertools
 import json
 import math
 import os
@@ -35,7 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from viresad.lab.reproduction import paper_params
-from viresad.lab.results import INTERVAL_S, SLO_S, pyplot, save_figure
+from viresad.lab.results import INTERVAL_S, SLO_S, knee, pyplot, save_figure
 
 from . import quiet
 from .run import PAPER_KNEE_CLIENTS
@@ -44,6 +43,8 @@ SWEEP_CLIENTS = (500, 600, 700, 800, 900, 1000, 1100, 1200, 1300, 1400)
 SWEEP_DURATION_S = 90.0
 SWEEP_WARMUP_S = 30.0
 PROBE_REQUESTS = 1000
+# The sweep stops once this many counts in a row miss the SLO (the knee is behind them).
+PAST_KNEE_POINTS = 2
 # A probe within this share of the calibration's (each figure) is the same machine; the
 # probe repeats to a few % on one machine (docs/testbed/README.md, "Calibration").
 SPEED_TOLERANCE = 0.15
@@ -78,10 +79,6 @@ def machine() -> str:
     except OSError:
         pass
     return f"{platform.node()}, {os.cpu_count()} CPUs {model}, {platform.platform()}"
-
-
-def now() -> str:
-    return time.strftime("%Y-%m-%dT%H:%M:%S%z")
 
 
 # ------------------------------------------------------------------------ speed
@@ -147,7 +144,7 @@ def probe(requests: int = PROBE_REQUESTS, seed: int = 1, per_page: dict | None =
             conn.close()
         finally:
             cluster.cleanup()
-    return Speed(1000 * db_s / requests, 1000 * own_s / requests, requests, now())
+    return Speed(1000 * db_s / requests, 1000 * own_s / requests, requests, quiet.timestamp())
 
 
 # ------------------------------------------------------------------------ the knee
@@ -166,14 +163,6 @@ def point(rows: list[dict[str, float]], warmup_s: float) -> dict[str, float]:
         "db_usage_pct": float(np.nanmean([r["db_usage_pct"] for r in kept])),
         "completed_requests": done,
     }
-
-
-def knee(curve: Sequence[tuple[float, float]], level_s: float = SLO_S) -> float:
-    """Clients where mRT first crosses `level_s` (linear between points; nan if never)."""
-    for (n0, m0), (n1, m1) in itertools.pairwise(sorted(curve)):
-        if m0 <= level_s < m1:
-            return n0 + (level_s - m0) / (m1 - m0) * (n1 - n0)
-    return math.nan
 
 
 def read_points(path: Path) -> list[dict[str, object]]:
@@ -252,7 +241,7 @@ def sweep(
         q = quiet.check()
         if not q.quiet:
             say(f"  warning: machine not quiet: {'; '.join(q.warnings)}")
-        started = now()
+        started = quiet.timestamp()
         res = run_testbed(
             "static",
             "wl1",
@@ -286,7 +275,23 @@ def sweep(
             f"db {p['db_usage_pct']:.1f} %, load {q.load_avg[0]:.2f}, "
             f"elapsed {elapsed:.0f} s, ETA {eta:.0f} s"
         )
+        if past_knee(points, n):
+            say(f"  the SLO is missed at {PAST_KNEE_POINTS} counts up to {n}: the knee is found")
+            break
     return points
+
+
+def past_knee(points: Sequence[dict[str, object]], upto: float) -> bool:
+    """The last PAST_KNEE_POINTS points up to `upto` clients all miss the SLO, after one
+    that met it: more clients only overload the machine for nothing."""
+    curve = sorted((float(p["clients"]), float(p["mrt_s"])) for p in points)  # type: ignore[arg-type]
+    mrt = [m for n, m in curve if n <= upto]
+    tail = mrt[-PAST_KNEE_POINTS:]
+    return (
+        len(mrt) > PAST_KNEE_POINTS
+        and all(m > SLO_S for m in tail)
+        and any(m <= SLO_S for m in mrt[:-PAST_KNEE_POINTS])
+    )
 
 
 # ------------------------------------------------------------------------ a calibration

@@ -20,9 +20,15 @@ the calibration constants). A run whose JSON has that record for the same durati
 a second invocation skips it (resume after an interruption; SIGTERM or Ctrl-C stops the
 runner with one line and exit status 143 or 130). Before each run the machine is
 checked (viresad.lab.testbed.quiet), for up to `--wait-quiet-s`; a run started on a busy
-machine logs the warnings and keeps them in its JSON. The knee sweep the client scale comes
-from (`--calibration`) is checked the same way: a sweep made on a busy machine or with
-raised cpu.shares is warned about at the start and noted in every run's record.
+machine logs the warnings and keeps them in its JSON.
+
+The clients are the paper's times the knee of the machine the runs are made on over the
+paper's 1,350 (viresad.lab.testbed.calibration): at its start the runner probes the
+machine's speed and takes the newest calibration under `--calibrations` made at that speed
+(or `--calibration DIR`), else sweeps one first. Each run is probed before it starts; a
+probe off the calibration's is warned about; both go to the run's record. A calibration
+whose sweep was made on a busy machine or with raised cpu.shares is warned about at the
+start and noted in every run's record.
 
 `--report` aggregates what exists into OUT/report.md: the paper's layout
 (viresad.lab.reproduction.markdown_tables: SISO and MIMO, per tier usage and allocation,
@@ -355,9 +361,9 @@ def report(runs: Sequence[Run], out: Path, duration_s: float) -> str:
         "",
     ]
     if records:
-        first = records[0][1]
+        commits = sorted({str(rec.get("commit", "?")) for _, rec in records})
         lines += [
-            f"Machine: {first.get('machine', '?')}; commit {first.get('commit', '?')}; "
+            f"Commits {', '.join(commits)}; the machines are in the calibrations' table; "
             f"first run {min(str(rec.get('started')) for _, rec in records)}, "
             f"last {max(str(rec.get('started')) for _, rec in records)}.",
             "",
@@ -431,7 +437,7 @@ def execute(
     probe made before it."""
     from .run import RENDER_CPU_MS, run_testbed
 
-    started = time.strftime("%Y-%m-%dT%H:%M:%S%z")
+    started = quiet.timestamp()
     t0 = time.monotonic()
     res = run_testbed(
         run.controller,

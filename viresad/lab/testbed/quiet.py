@@ -26,6 +26,11 @@ from pathlib import Path
 from .run import CLIENT_CPU, TIER_CPU
 
 
+def timestamp() -> str:
+    """Local time as the campaign's records and the calibration write it."""
+    return time.strftime("%Y-%m-%dT%H:%M:%S%z")
+
+
 @dataclass(frozen=True)
 class Limits:
     cpu_busy_pct: float = 10.0  # a CPU busier than this (all processes) is not quiet
@@ -49,7 +54,7 @@ class Quiet:
     busy: tuple[Busy, ...]
     warnings: tuple[str, ...]
     window_s: float
-    time: str = field(default_factory=lambda: time.strftime("%Y-%m-%dT%H:%M:%S%z"))
+    time: str = field(default_factory=lambda: timestamp())
 
     @property
     def quiet(self) -> bool:
