@@ -544,7 +544,6 @@ def main(argv: list[str] | None = None) -> int:
         say(f"testbed unavailable: {reason}")
         return 2
     skipped = len(runs) - len(pending(runs, out, args.duration_s))
-    t_start = time.monotonic()
     finished, run = 0, None
     try:
         # SIGTERM between runs too (while waiting for quiet, probing, writing the outputs)
@@ -569,6 +568,7 @@ def main(argv: list[str] | None = None) -> int:
                 f"{len(todo)} runs to go ({skipped} done before, skipped): about "
                 f"{hms(estimate_s(len(todo), args.duration_s))}"
             )
+            t_start = time.monotonic()  # the ETA: runs only, not a calibration sweep
             for k, run in enumerate(todo, 1):
                 q = wait_quiet(args.wait_quiet_s, say)
                 if not q.quiet:
