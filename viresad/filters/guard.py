@@ -219,31 +219,37 @@ class Guard:
         # 3. the outcome of the probe in flight (started one interval ago)
         probe_cap, probe_usage = self.probe_cap[rows], self.probe_usage[rows]
         in_flight = known & np.isfinite(probe_cap)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            rise = safe_cap / probe_cap
-            followed = in_flight & (rise >= MIN_RISE)
-            followed &= y >= probe_usage + margin * probe_cap
-            # and moved with the cap: log-log slope >= FOLLOW_SLOPE (a pinned domain's usage
-            # rises as its cap does, slope 1; a steady one's noise fakes a point, not that)
-            rose = np.log(np.maximum(y, 1e-9) / np.maximum(probe_usage, 1e-9))
-            followed &= rose >= FOLLOW_SLOPE * np.log(np.maximum(rise, 1e-9))
-            pinned_reading = probe_usage / probe_cap
-        failed = in_flight & ~followed
-        if followed.any():
-            old = self.ratio[rows]
-            seen = np.clip(pinned_reading, par["guard_min_ratio"], 1.0)
-            mixed = np.where(np.isfinite(old), (1 - LEARN_WEIGHT) * old + LEARN_WEIGHT * seen, seen)
-            self.ratio[rows] = np.where(followed, mixed, old)
-            self._host_stale = True
-            self.backoff_len[rows] = np.where(followed, BACKOFF_MIN, self.backoff_len[rows])
-        if failed.any():
-            length = self.backoff_len[rows]
-            self.backoff_until[rows] = np.where(
-                failed, self.interval + length, self.backoff_until[rows]
-            )
-            self.backoff_len[rows] = np.where(failed, np.minimum(2 * length, BACKOFF_MAX), length)
-        self.probe_cap[rows] = np.where(in_flight, np.nan, probe_cap)
-        self.probe_usage[rows] = np.where(in_flight, np.nan, probe_usage)
+        followed = np.zeros(len(y), dtype=bool)
+        if in_flight.any():  # most intervals have no probe in flight: nothing to judge
+            with np.errstate(invalid="ignore", divide="ignore"):
+                rise = safe_cap / probe_cap
+                followed = in_flight & (rise >= MIN_RISE)
+                followed &= y >= probe_usage + margin * probe_cap
+                # and moved with the cap: log-log slope >= FOLLOW_SLOPE (a pinned domain's usage
+                # rises as its cap does, slope 1; a steady one's noise fakes a point, not that)
+                rose = np.log(np.maximum(y, 1e-9) / np.maximum(probe_usage, 1e-9))
+                followed &= rose >= FOLLOW_SLOPE * np.log(np.maximum(rise, 1e-9))
+                pinned_reading = probe_usage / probe_cap
+            failed = in_flight & ~followed
+            if followed.any():
+                old = self.ratio[rows]
+                seen = np.clip(pinned_reading, par["guard_min_ratio"], 1.0)
+                mixed = np.where(
+                    np.isfinite(old), (1 - LEARN_WEIGHT) * old + LEARN_WEIGHT * seen, seen
+                )
+                self.ratio[rows] = np.where(followed, mixed, old)
+                self._host_stale = True
+                self.backoff_len[rows] = np.where(followed, BACKOFF_MIN, self.backoff_len[rows])
+            if failed.any():
+                length = self.backoff_len[rows]
+                self.backoff_until[rows] = np.where(
+                    failed, self.interval + length, self.backoff_until[rows]
+                )
+                self.backoff_len[rows] = np.where(
+                    failed, np.minimum(2 * length, BACKOFF_MAX), length
+                )
+            self.probe_cap[rows] = np.where(in_flight, np.nan, probe_cap)
+            self.probe_usage[rows] = np.where(in_flight, np.nan, probe_usage)
 
         # 1. pinned, on evidence only (the module's docstring)
         ratio = self.ratio[rows]
