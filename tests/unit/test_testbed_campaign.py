@@ -75,6 +75,23 @@ def test_plan_goes_seed_by_seed():
     assert [r.seed for r in runs if r.mode == "mimo"][-1] == 2
 
 
+def test_each_seed_starts_the_controllers_elsewhere():
+    runs = campaign.plan(seeds=3, mimo_seeds=2)
+    for mode, wl in (("siso", "wl1"), ("mimo", "wl2")):
+        order = {
+            s: [
+                r.stem.rsplit("-seed", 1)[0]
+                for r in runs
+                if (r.mode, r.workload, r.seed) == (mode, wl, s)
+            ]
+            for s in (1, 2)
+        }
+        assert sorted(order[1]) == sorted(order[2]) and order[1] != order[2]
+        assert order[1][0] != order[2][0]
+    firsts = {r.stem for r in runs if r.mode == "siso" and r.workload == "wl1"}
+    assert len(firsts) == 24  # every cell at every seed, still
+
+
 def test_code_equations_are_the_reproductions():
     run = Run("siso", "wl1", "code", "hinf", 1)
     p = run.params()

@@ -10,7 +10,7 @@ differing only by the fixed process noise), last, adaptive and static, `--seeds`
 MIMO (web and db as one group): kalman, hinf and mcckf with the code equations,
 `--mimo-seeds` seeds (mcckf has no MIMO code form, params.NO_MIMO_CODE_FORM: printed).
 Runs go seed by seed, so an interrupted campaign has every controller at the seeds it
-finished.
+finished; within a seed the controllers start from a different one each seed (`rotated`).
 
 Each run is `run.run_testbed` for `--duration-s` (the paper's 250 s; shorter only for a
 smoke test) and writes OUT/WL-MODE/CONTROLLER-EQUATIONS-seedN.{csv,json,png} through
@@ -51,6 +51,7 @@ import time
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
+from typing import TypeVar
 
 import numpy as np
 
@@ -60,6 +61,8 @@ from viresad.params import FilterParams
 
 from . import calibration, quiet
 from .run import PAPER_KNEE_CLIENTS
+
+T = TypeVar("T")
 
 # (controller, equations) of the SISO table; kalman, last, adaptive, static: printed only
 SISO_CELLS = (
@@ -127,16 +130,25 @@ def mimo_equations(controller: str) -> str:
     return "printed" if p.problems(grouped=True) else MIMO_EQUATIONS
 
 
+def rotated(items: Sequence[T], seed: int) -> list[T]:
+    """`items` from a different start in each seed (by a third of the list): a machine that
+    drifts during a block then favours no controller in every seed."""
+    shift = (seed - 1) * max(1, len(items) // 3) % len(items)
+    return [*items[shift:], *items[:shift]]
+
+
 def plan(seeds: int = 3, mimo_seeds: int = 2) -> list[Run]:
     """Every run of the campaign, seed by seed (module docstring)."""
     runs = []
     for seed in range(1, max(seeds, mimo_seeds) + 1):
         for wl in WORKLOADS_RUN:
             if seed <= seeds:
-                runs += [Run("siso", wl, eq, ctl, seed) for ctl, eq in SISO_CELLS]
+                cells = rotated(SISO_CELLS, seed)
+                runs += [Run("siso", wl, eq, ctl, seed) for ctl, eq in cells]
             if seed <= mimo_seeds:
                 runs += [
-                    Run("mimo", wl, mimo_equations(ctl), ctl, seed) for ctl in MIMO_CONTROLLERS
+                    Run("mimo", wl, mimo_equations(ctl), ctl, seed)
+                    for ctl in rotated(MIMO_CONTROLLERS, seed)
                 ]
     return runs
 
