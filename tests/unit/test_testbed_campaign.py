@@ -383,6 +383,9 @@ def test_report_names_each_runs_calibration(tmp_path):
     )
     assert "| cal/b | 880 | 0.652 | 1 | 2.90-2.90 | 0.55-0.55 | B |" in text
     assert "did not match their calibration's: wl1 siso hinf seed 1." in text
+    # run by run: the probe, and the run's own CPU per request (15 % x 250 s / 30,000)
+    assert "| wl1 siso hinf seed 1 | t | 2.90 | 1.25 | 4.58 | 0.90 |" in text
+    assert "| wl1 siso kalman seed 1 | t | - | 1.25 | 4.58 | 0.90 |" in text
 
 
 def test_calibrate_writes_machine_json_and_refuses_a_moving_machine(tmp_path, monkeypatch):

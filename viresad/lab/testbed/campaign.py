@@ -355,6 +355,36 @@ def calibration_lines(records: Sequence[tuple[Run, dict[str, object]]]) -> list[
     return lines
 
 
+def speed_lines(records: Sequence[tuple[Run, dict[str, object]]], out: Path) -> list[str]:
+    """Per run, in the order made: the probe before it and the CPU per request the run's
+    own tiers spent (mean usage x duration / completed requests), beside its SLO
+    obedience: how much the machine's speed moved, and whether the results moved with it."""
+    rows = []
+    for run, rec in sorted(records, key=lambda rr: str(rr[1].get("started", ""))):
+        s = load_summary(run.json_path(out))
+        if s is None or not s.completed_requests:
+            continue
+        dur = float(rec.get("duration_s") or DEFAULT_DURATION_S)  # type: ignore[arg-type]
+        per = {t: 10 * s.usage_pct[t] * dur / s.completed_requests for t in ("web", "db")}
+        sp = rec.get("speed") if isinstance(rec.get("speed"), dict) else {}
+        probe = f"{sp['db_ms']:.2f}" if sp else "-"  # type: ignore[index]
+        rows.append(
+            f"| {run.label()} | {str(rec.get('started', '?'))[:16]} | {probe} | "
+            f"{per['db']:.2f} | {per['web']:.2f} | {s.slo_obedience:.2f} |"
+        )
+    if not rows:
+        return []
+    return [
+        "The machine's speed, run by run (ms of CPU per request; the probe: "
+        "viresad.lab.testbed.calibration.probe, before the run):",
+        "",
+        "| run | started | probe: db | run: db | run: web | SLO obedience |",
+        "|---|---|---:|---:|---:|---:|",
+        *rows,
+        "",
+    ]
+
+
 def _span(values: Sequence[float]) -> str:
     return f"{min(values):.2f}-{max(values):.2f}" if values else "-"
 
@@ -386,6 +416,7 @@ def report(runs: Sequence[Run], out: Path, duration_s: float) -> str:
     for run, rec in busy:
         warn = "; ".join((rec.get("quiet") or {}).get("warnings", ()))  # type: ignore[union-attr]
         lines.append(f"- {run.label()}: {warn}")
+    lines += ["", *speed_lines(records, out)] if busy else speed_lines(records, out)
     for wl in WORKLOADS_RUN:
         tables = {
             mode.upper(): {
