@@ -417,3 +417,11 @@ def test_the_sweep_stops_two_counts_past_the_knee():
     assert not calibration.past_knee(pts, 700)
     overloaded = [{"clients": n, "mrt_s": 2.0} for n in (500, 600, 700)]
     assert not calibration.past_knee(overloaded, 700)  # no count met the SLO: go on, or widen
+
+
+def test_a_calibration_that_cannot_be_read_is_one_line_and_exit_2(tmp_path, capsys, monkeypatch):
+    args, executed = fake_campaign(monkeypatch, tmp_path, max_runs=1)
+    (tmp_path / "cal" / "machine.json").write_text("{not json")
+    assert campaign.main(args) == 2
+    out = capsys.readouterr().out.splitlines()
+    assert out[-1].startswith("no calibration: ") and not executed

@@ -594,12 +594,16 @@ def main(argv: list[str] | None = None) -> int:
             speed = None if args.no_probe else calibration.probe()
             if speed is not None:
                 say(f"this machine: {speed.text()}")
-            cal = choose_calibration(
-                args.calibration,
-                Path(args.calibrations),
-                speed or calibration.Speed(math.nan, math.nan),
-                say,
-            )
+            try:
+                cal = choose_calibration(
+                    args.calibration,
+                    Path(args.calibrations),
+                    speed or calibration.Speed(math.nan, math.nan),
+                    say,
+                )
+            except (ValueError, OSError, KeyError, TypeError) as exc:
+                say(f"no calibration: {exc}")
+                return 2
             say(
                 f"calibration {cal.folder}: knee {cal.knee_clients:.0f} clients, scale "
                 f"{cal.scale:.3f}" + (f" ({cal.speed.text()})" if cal.speed else "")
