@@ -37,9 +37,7 @@ A_MIN, A_MAX = 20, 100
 TOL = 5.0  # percent points of usage (emulation is noisy)
 INTERVAL = 5
 PRECAP = 90  # set by hand on `steady` before the daemon starts
-# `late` steps up this long after its creation. Its boot under QEMU took over 80 s on a
-# slow machine (2026-12-24: it had not run when a 40-s step was due, and 3 checks failed)
-STEP_AFTER_S = 120
+STEP_AFTER_S = 40  # `late` steps up this long after its creation
 LATE_DUTY_PCT = 60  # `late`'s demand after its step
 # Pinned, a guest reads ~0.85 of its cap here (issue 14), so usage / c raises the cap by
 # only ~6 % an interval: +10 points take up to this many intervals.
@@ -201,7 +199,7 @@ def test_steady_guests_converge_to_usage_over_c(scenario):
 def test_step_up_raises_cap_within_a_few_intervals(scenario):
     rows, ts = scenario["rows"], scenario["late_step_t"]
     # Before: well before the step. A window that ends at the step saw the step already
-    # (the guest counts its STEP_AFTER_S on its own clock): CI once had caps 25 -> 33 in it.
+    # (the guest counts its 40 s on its own clock): CI once had caps 25 -> 33 in it.
     before = [
         r["caps"]["late"]
         for r in window(rows, scenario["late_created_t"] + INTERVAL, ts - 3 * INTERVAL)
@@ -247,7 +245,7 @@ def test_dry_run_writes_nothing(scenario):
 
 
 def test_guest_created_mid_run_is_controlled(scenario):
-    # up to 3 intervals before the step: the guest counts its STEP_AFTER_S on its own clock, so a
+    # up to 3 intervals before the step: the guest counts its 40 s on its own clock, so a
     # window that ends at the step can see the step already (as in the step test)
     rows = window(
         scenario["rows"], scenario["late_created_t"], scenario["late_step_t"] - 3 * INTERVAL
