@@ -34,10 +34,15 @@ def test_the_suites_settings_reach_the_daemons_config(tmp_path):
     assert "# true: compute and export everything, write no cap" in text
 
 
-def test_the_controllers_filter_not_a_commented_example(tmp_path):
+def test_the_controllers_filter_not_a_commented_example(tmp_path, monkeypatch):
     text = rx.host_config(filter="kalman")
     assert loaded(text, tmp_path).controller.filter == "kalman"
-    assert "#    filter: hinf" in text  # the commented example is left as it is
+    # a commented example before the key, as an operator's copy of host.yaml may have
+    (tmp_path / "config").mkdir()
+    head = "#  filter: hinf   # an example\ncontroller:\n  # filter: adaptive\n"
+    (tmp_path / "config" / "host.yaml").write_text(head + "  filter: mcckf  # kept\n")
+    monkeypatch.setattr(rx, "REPO", tmp_path)
+    assert rx.host_config(filter="kalman") == head + "  filter: kalman  # kept\n"
 
 
 def test_a_key_host_yaml_does_not_set_is_an_error():

@@ -148,7 +148,7 @@ def fake_campaign(monkeypatch, tmp_path, max_runs, interrupt_at=None, probes=Non
     each run executed."""
     executed: list[tuple[Run, calibration.Calibration, calibration.Speed | None]] = []
 
-    def fake_execute(run, out, duration_s, q, cal, speed=None, cpu_shares=None):
+    def fake_execute(run, out, duration_s, q, cal, speed=None, cpu_shares=None, cal_warning=None):
         if len(executed) + 1 == interrupt_at:  # before the run's record is written
             os.kill(os.getpid(), signal.SIGTERM)
         finish(out, run, summary(run.controller, 0.9), duration_s=duration_s)
@@ -372,6 +372,7 @@ def test_report_names_each_runs_calibration(tmp_path):
         runs[1],
         summary("hinf", 0.9),
         knee_clients=880,
+        scale=0.6,  # the scale the run was made at, not recomputed from the knee
         machine="B",
         calibration="cal/b",
         speed=speed,
@@ -381,7 +382,7 @@ def test_report_names_each_runs_calibration(tmp_path):
     assert (
         "| docs/testbed/calibration (before machine.json) | 1200 | 0.889 | 1 | - | - | A |" in text
     )
-    assert "| cal/b | 880 | 0.652 | 1 | 2.90-2.90 | 0.55-0.55 | B |" in text
+    assert "| cal/b | 880 | 0.600 | 1 | 2.90-2.90 | 0.55-0.55 | B |" in text
     assert "did not match their calibration's: wl1 siso hinf seed 1." in text
     # run by run: the probe, and the run's own CPU per request (15 % x 250 s / 30,000)
     assert "| wl1 siso hinf seed 1 | t | 2.90 | 1.25 | 4.58 | 0.90 |" in text
@@ -417,6 +418,45 @@ def test_the_sweep_stops_two_counts_past_the_knee():
     assert not calibration.past_knee(pts, 700)
     overloaded = [{"clients": n, "mrt_s": 2.0} for n in (500, 600, 700)]
     assert not calibration.past_knee(overloaded, 700)  # no count met the SLO: go on, or widen
+
+
+def test_execute_records_the_runs_calibration_and_probe(tmp_path, monkeypatch):
+    from viresad.lab.testbed.run import TestbedResult
+
+    made: list[dict[str, object]] = []
+    rows = [
+        {"interval": float(i), "clients": 477.0, "mrt_s": 0.2}
+        | {f"{tier}_{key}_pct": 30.0 for tier in ("web", "db") for key in ("usage", "allocation")}
+        for i in range(3)
+    ]
+
+    def fake_run_testbed(controller, workload, seed, params, **kw):
+        made.append(kw)
+        return TestbedResult(
+            rows=rows, summary=summary(controller, 0.8), pinned="cpuset", setup_s=1.5
+        )
+
+    monkeypatch.setattr("viresad.lab.testbed.run.run_testbed", fake_run_testbed)
+    folder = write_calibration(tmp_path / "cal", 945.0, calibration.Speed(2.0, 1.0))
+    cal = calibration.read(folder)
+    q = quiet.Quiet((0.1, 0.1, 0.1), 0.0, {0: 1.0, 1: 1.0}, (), (), 3.0)
+    run_siso = next(r for r in campaign.plan() if r.mode == "siso")
+    run_mimo = next(r for r in campaign.plan() if r.mode == "mimo")
+    out = tmp_path / "out"
+    campaign.execute(run_siso, out, 60.0, q, cal, calibration.Speed(2.5, 1.0), None, "a warning")
+    campaign.execute(run_mimo, out, 60.0, q, cal, calibration.Speed(2.1, 1.0))
+    assert [(kw["scale"], kw["mimo"], kw["duration_s"]) for kw in made] == [
+        (cal.scale, False, 60.0),
+        (cal.scale, True, 60.0),
+    ]
+    siso, mimo = (campaign.run_record(r.json_path(out)) for r in (run_siso, run_mimo))
+    assert siso is not None and mimo is not None
+    assert siso["scale"] == pytest.approx(0.7) and siso["knee_clients"] == 945.0
+    assert siso["calibration"] == str(folder) and siso["setup_s"] == 1.5
+    assert (siso["speed"]["db_ms"], siso["speed"]["app_ms"]) == (2.5, 1.0)  # type: ignore[index]
+    assert siso["speed_matches"] is False and mimo["speed_matches"] is True  # 25 %, 5 % off
+    assert siso["calibration_warning"] == "a warning" and mimo["calibration_warning"] is None
+    assert (out / run_siso.folder / f"{run_siso.stem}.csv").exists()
 
 
 def test_a_calibration_that_cannot_be_read_is_one_line_and_exit_2(tmp_path, capsys, monkeypatch):

@@ -318,11 +318,14 @@ def spread_lines(
 def calibration_lines(records: Sequence[tuple[Run, dict[str, object]]]) -> list[str]:
     """Which calibration (the machine's knee) each run's clients came from, with the speed
     probes of its runs; runs whose probe did not match their calibration's, by name."""
-    groups: dict[tuple[str, float, str], list[tuple[Run, dict[str, object]]]] = {}
+    groups: dict[tuple[str, float, float, str], list[tuple[Run, dict[str, object]]]] = {}
     for run, rec in records:
+        knee_clients = float(rec.get("knee_clients") or math.nan)  # type: ignore[arg-type]
         key = (
             str(rec.get("calibration") or "docs/testbed/calibration (before machine.json)"),
-            float(rec.get("knee_clients") or math.nan),  # type: ignore[arg-type]
+            knee_clients,
+            # the scale the run was made at (records before it was kept: from the knee)
+            float(rec.get("scale") or knee_clients / PAPER_KNEE_CLIENTS),  # type: ignore[arg-type]
             str(rec.get("machine", "?")),
         )
         groups.setdefault(key, []).append((run, rec))
@@ -336,12 +339,12 @@ def calibration_lines(records: Sequence[tuple[Run, dict[str, object]]]) -> list[
         "|---|---:|---:|---:|---|---|---|",
     ]
     moved = []
-    for (folder, knee_clients, where), members in groups.items():
+    for (folder, knee_clients, scale, where), members in groups.items():
         speeds = [rec["speed"] for _, rec in members if isinstance(rec.get("speed"), dict)]
         db = [float(sp["db_ms"]) for sp in speeds]  # type: ignore[index]
         app = [float(sp["app_ms"]) for sp in speeds]  # type: ignore[index]
         lines.append(
-            f"| {folder} | {knee_clients:.0f} | {knee_clients / PAPER_KNEE_CLIENTS:.3f} | "
+            f"| {folder} | {knee_clients:.0f} | {scale:.3f} | "
             f"{len(members)} | "
             f"{_span(db)} | {_span(app)} | {where} |"
         )
@@ -474,10 +477,11 @@ def execute(
     cal: calibration.Calibration,
     speed: calibration.Speed | None = None,
     cpu_shares: int | None = None,
+    cal_warning: str | None = None,
 ) -> Summary:
     """One run at the calibration's scale: the testbed, its outputs, then its `run` record
     in the JSON (last, so an interruption before it leaves the run pending). `speed`: the
-    probe made before it."""
+    probe made before it; `cal_warning`: calibration_warning's, found once at the start."""
     from .run import RENDER_CPU_MS, run_testbed
 
     started = quiet.timestamp()
@@ -515,7 +519,7 @@ def execute(
         "speed": asdict(speed) if speed is not None else None,
         "speed_matches": None if speed is None or cal.speed is None else speed.matches(cal.speed),
         "render_cpu_ms": RENDER_CPU_MS,
-        "calibration_warning": calibration_warning(Path(cal.folder)),
+        "calibration_warning": cal_warning,
         "quiet": q.record(),
         "commit": _commit(),
         "machine": calibration.machine(),
@@ -628,7 +632,9 @@ def main(argv: list[str] | None = None) -> int:
                         f"  warning: {run.label()}: this machine's speed moved ({speed.text()}; "
                         f"the calibration's {cal.speed.text()})"
                     )
-                summary = execute(run, out, args.duration_s, q, cal, speed, args.cpu_shares)
+                summary = execute(
+                    run, out, args.duration_s, q, cal, speed, args.cpu_shares, warning
+                )
                 finished = k
                 elapsed = time.monotonic() - t_start
                 eta = elapsed / k * (len(todo) - k)
