@@ -168,6 +168,7 @@ class CapWriter:
         self.readback_every_s = READBACK_EVERY_S
         self._read_back_at = -math.inf  # time.monotonic() of the last read-back
         self._absent: dict[DomainRef, int] = {}  # state entries not listed, read-backs in a row
+        self._deferred: dict[DomainRef, int] = {}  # pending writes, control steps deferred in a row
 
     @property
     def written(self) -> set[DomainRef]:
@@ -387,13 +388,18 @@ class CapWriter:
         return True
 
     def _write(self, config: Config, pending: list[tuple[float, DomainInfo, int]]) -> bool:
-        """Write caps, largest rise first, within a time budget of half an interval.
+        """Write caps, the longest deferred first, then the largest rise first, within a time
+        budget of half an interval.
 
         What does not fit (a slow or hanging xl) is deferred: those domains keep the cap in
-        force and are reconsidered next interval. After a timeout the rest of this interval's
-        writes are deferred too, so a hanging tool cannot stall the loop. Returns success.
+        force and are reconsidered next interval, ahead of the others, so that each write lands
+        within as many intervals as there are writes (by rise alone, a fall waited behind new
+        rises for good: a cap of 90 held for four intervals while 48 was due, on an emulated
+        Dom0 where one xl write took 3-5 s). After a timeout the rest of this interval's writes
+        are deferred too, so a hanging tool cannot stall the loop. Returns success.
         """
-        pending.sort(key=lambda item: -item[0])
+        waited, self._deferred = self._deferred, {}
+        pending.sort(key=lambda item: (-waited.get(item[1].ref, 0), -item[0]))
         budget_end = time.monotonic() + WRITE_BUDGET * config.interval
         ok = True
         if not config.dry_run:
@@ -408,6 +414,8 @@ class CapWriter:
                     self._inflight.add(info.ref)
             if closing or self.stop.is_set() or time.monotonic() > budget_end:
                 deferred = len(pending) - done
+                for _, later, _ in pending[done:]:
+                    self._deferred[later.ref] = waited.get(later.ref, 0) + 1
                 self.metrics.cap_writes.labels("deferred").inc(deferred)
                 self.errors.rate_limited(
                     "set_cap",

@@ -17,6 +17,7 @@ One boot per scheduler runs one scenario (the `scenario` fixture); the tests che
 from __future__ import annotations
 
 import os
+import re
 import sys
 import time
 
@@ -37,7 +38,9 @@ A_MIN, A_MAX = 20, 100
 TOL = 5.0  # percent points of usage (emulation is noisy)
 INTERVAL = 5
 PRECAP = 90  # set by hand on `steady` before the daemon starts
-STEP_AFTER_S = 40  # `late` steps up this long after its creation
+# `late` steps up this long after its boot (its own clock): on a slow Dom0 the daemon's
+# intervals take 10-20 s, and `late`, at a_min while it is built, needs several to converge
+STEP_AFTER_S = 120
 LATE_DUTY_PCT = 60  # `late`'s demand after its step
 # Pinned, a guest reads ~0.85 of its cap here (issue 14), so usage / c raises the cap by
 # only ~6 % an interval: +10 points take up to this many intervals.
@@ -139,9 +142,13 @@ def run_scenario(h: rx.Host) -> dict:
     res["snap_a"] = consistent_snapshot(h)
     res["snap_a_t"] = h.now()
 
-    created = h.now()
-    h.create_guest("late", duty_pct=15, step=(LATE_DUTY_PCT, STEP_AFTER_S), t0=created)
-    res["late_created_t"], res["late_step_t"] = created, created + STEP_AFTER_S
+    # `late` counts STEP_AFTER_S from its boot: `xl create` returns just after it unpauses
+    # the guest, and a slow Dom0 takes a minute or more to build it (the step then came
+    # before the guest ran when it counted from the creation: CI, 2026-12-24)
+    res["late_create_t"] = h.now()
+    h.create_guest("late", duty_pct=15, step=(LATE_DUTY_PCT, STEP_AFTER_S))
+    up = h.now()
+    res["late_created_t"], res["late_step_t"] = up, up + STEP_AFTER_S
     h.destroy("mid")
     res["mid_destroyed_t"] = h.now()
     h.sleep_until(res["late_step_t"] + 12 * INTERVAL)
@@ -199,7 +206,7 @@ def test_steady_guests_converge_to_usage_over_c(scenario):
 def test_step_up_raises_cap_within_a_few_intervals(scenario):
     rows, ts = scenario["rows"], scenario["late_step_t"]
     # Before: well before the step. A window that ends at the step saw the step already
-    # (the guest counts its 40 s on its own clock): CI once had caps 25 -> 33 in it.
+    # (the guest counts its seconds on its own clock): CI once had caps 25 -> 33 in it.
     before = [
         r["caps"]["late"]
         for r in window(rows, scenario["late_created_t"] + INTERVAL, ts - 3 * INTERVAL)
@@ -245,19 +252,20 @@ def test_dry_run_writes_nothing(scenario):
 
 
 def test_guest_created_mid_run_is_controlled(scenario):
-    # up to 3 intervals before the step: the guest counts its 40 s on its own clock, so a
+    # up to 3 intervals before the step: the guest counts its seconds on its own clock, so a
     # window that ends at the step can see the step already (as in the step test)
-    rows = window(
-        scenario["rows"], scenario["late_created_t"], scenario["late_step_t"] - 3 * INTERVAL
-    )
+    end = scenario["late_step_t"] - 3 * INTERVAL
+    rows = window(scenario["rows"], scenario["late_created_t"], end)
     caps = [r["caps"]["late"] for r in rows if "late" in r.get("caps", {})]
     assert caps and caps[-1] > 0, caps
-    u = mean_usage(rows[-2 * INTERVAL :], "late")
-    # the lowest cap of the last two intervals: a saturation-guard probe (late sits at a_min,
-    # reading most of it, or drains the work owed since its boot) raises a cap for one
-    # interval; a cap held above usage / c for two would fail
-    last = min(caps[-2 * INTERVAL :])
-    assert abs(last * C - expected_cap(u) * C) <= TOL, (u, caps[-2 * INTERVAL :])
+    tail = window(rows, end - 4 * INTERVAL, end)
+    u = mean_usage(tail, "late")
+    # the lowest cap of the last 20 s (two of the daemon's intervals on a slow Dom0): a
+    # saturation-guard probe (late sits at a_min, reading most of it, or drains the work owed
+    # since its boot) raises a cap for one interval; a cap held above usage / c would fail
+    tail_caps = [r["caps"]["late"] for r in tail if "late" in r.get("caps", {})]
+    assert tail_caps, "no caps for late in the 20 s before the step"
+    assert abs(min(tail_caps) * C - expected_cap(u) * C) <= TOL, (u, tail_caps)
 
 
 def test_destroyed_guest_is_dropped(scenario):
@@ -271,7 +279,9 @@ def test_on_exit_restore_puts_back_caps_found_at_start(scenario):
     after = scenario["caps_after"]
     assert after["steady"] == PRECAP, after
     assert after["late"] == 0 and after["excl"] == 0 and after["Domain-0"] == 0, after
-    assert scenario["stop_s"] < 15
+    # every write of on_exit done (stop_daemon fails when the daemon outlives 30 s); not a
+    # bound on seconds: on a slow Dom0 each xl write took 3-6 s (stop 18.7 s, 2026-12-24)
+    assert re.search(r"on_exit restore: (\d+) of \1 domain\(s\) done", scenario["log"])
 
 
 def test_metrics_serve_the_caps_the_hypervisor_shows(scenario):

@@ -63,6 +63,26 @@ def test_largest_rise_first_and_only_what_changed():
     assert w.written == {r["high"], r["low"]}
 
 
+def test_a_deferred_write_goes_first_next_interval(monkeypatch):
+    """One write per interval fits (xl slower than the budget): the fall of `fall`, behind
+    rises that come back every interval, lands within 3 intervals instead of never."""
+    w, be, r = writer(fall=90, a=30, b=30)
+    cfg = build({"interval": 1}, "t")  # a budget of 0.5 s
+    written = be.set_cap
+
+    def slow_xl(domain, cap_pct):  # the first write of a step always starts; 0.6 s > budget
+        time.sleep(0.6)
+        written(domain, cap_pct)
+
+    monkeypatch.setattr(be, "set_cap", slow_xl)
+    infos = [DomainInfo(r[n], 1) for n in ("fall", "a", "b")]
+    for step in range(1, 4):
+        w.apply(cfg, infos, [50.0, 30.0 + 10 * step, 31.0 + 10 * step], [P] * 3)
+    # by rise alone: b, a, b (and `fall` never)
+    assert [ref.name for _, ref, _ in be.calls] == ["b", "a", "fall"]
+    assert be.caps[r["fall"]] == 50 and writes(w, "deferred") == 2 * 3
+
+
 def test_a_cap_outside_the_bounds_is_rewritten_within_the_deadband():
     w, be, r = writer(web=150)  # set by someone else, above a_max
     cfg = build({"min_cap_change": 5}, "t")

@@ -214,6 +214,25 @@ def test_set_cap_exact_argv_on_credit_and_credit2(host: Host, make) -> None:
     assert host.calls()[-2:] == [["xl", "sched-credit"], ["xl", "sched-credit2"]]
 
 
+def test_read_caps_lists_only_the_schedulers_the_pools_run(host: Host, make) -> None:
+    host.state["pools"] = {"Pool-0": {"sched": "credit2", "cpus": 8}}
+    host.domain(EVIL)["pool"] = "Pool-0"
+    host.write()
+    backend = make()
+    before = len(host.calls())
+    assert backend.read_caps() == {DOM0: 0, WEB_REF: 0, EVIL_REF: 0}
+    assert host.calls()[before:] == [["xl", "sched-credit2"]]
+    # a pool of the other scheduler appears: the mapping refresh finds it (unknown pool),
+    # and the next read lists both
+    host.state["pools"]["legacy"] = {"sched": "credit", "cpus": 2}
+    host.domain(EVIL)["pool"] = "legacy"
+    host.write()
+    backend._refresh_mapping()
+    before = len(host.calls())
+    backend.read_caps()
+    assert host.calls()[before:] == [["xl", "sched-credit"], ["xl", "sched-credit2"]]
+
+
 def test_wrong_scheduler_is_redetected_and_retried_once(host: Host, make) -> None:
     backend = make()
     host.state["pools"]["Pool-0"]["sched"] = "credit"  # the backend still believes credit2

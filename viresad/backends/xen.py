@@ -297,7 +297,7 @@ class XenBackend:
     def read_caps(self) -> dict[DomainRef, int]:
         with self._lock:
             caps: dict[DomainRef, int] = {}
-            for command in ("sched-credit", "sched-credit2"):
+            for command in self._cap_listings():
                 argv = [self._xl, command]
                 out = self._run("read_caps", argv)
                 try:
@@ -320,6 +320,16 @@ class XenBackend:
                     if dom is not None and dom.name == row.name and self._is_unique(dom):
                         caps[DomainRef(dom.name, dom.domid)] = row.cap
             return caps
+
+    def _cap_listings(self) -> tuple[str, ...]:
+        """The `xl sched-*` listings that can hold a cap here: those of the schedulers the
+        cpupools run (the mapping refresh re-reads the pools when a domain's is unknown),
+        both until the pools are known. Each listing is an xl call under xl's lock: on an
+        emulated Dom0 one took 3-5 s, and the one of an unused scheduler timed out."""
+        if not self._pools:
+            return ("sched-credit", "sched-credit2")
+        used = {_SCHED_COMMANDS[s] for s in self._pools.values() if s in _SCHED_COMMANDS}
+        return tuple(c for c in ("sched-credit", "sched-credit2") if c in used)
 
     def set_cap(self, domain: DomainRef, cap_pct: int) -> None:
         self._write_cap(domain, cap_pct, "set_cap")
