@@ -388,8 +388,8 @@ class CapWriter:
         return True
 
     def _write(self, config: Config, pending: list[tuple[float, DomainInfo, int]]) -> bool:
-        """Write caps, the longest deferred first, then the largest rise first, within a time
-        budget of half an interval.
+        """Write caps, the longest deferred first, then rises before falls, each the largest
+        first, within a time budget of half an interval.
 
         What does not fit (a slow or hanging xl) is deferred: those domains keep the cap in
         force and are reconsidered next interval, ahead of the others, so that each write lands
@@ -399,7 +399,7 @@ class CapWriter:
         are deferred too, so a hanging tool cannot stall the loop. Returns success.
         """
         waited, self._deferred = self._deferred, {}
-        pending.sort(key=lambda item: (-waited.get(item[1].ref, 0), -item[0]))
+        pending.sort(key=lambda item: (-waited.get(item[1].ref, 0), item[0] <= 0, -abs(item[0])))
         budget_end = time.monotonic() + WRITE_BUDGET * config.interval
         ok = True
         if not config.dry_run:

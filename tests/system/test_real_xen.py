@@ -8,7 +8,10 @@ production (`python3 -m viresad --config ...`, real /usr/sbin/xl and /usr/sbin/x
 
 One boot per scheduler runs one scenario (the `scenario` fixture); the tests check it:
   guests: steady (duty 30, pre-capped at 90 by hand), mid (duty 50, destroyed mid-run),
-          excl (duty 20, in `exclude`), late (created mid-run at duty 15, steps to 60)
+          excl (duty 20, in `exclude`, capped at 20 by hand), late (created mid-run, after
+          mid's end, at duty 15, steps to 60)
+  Under TCG each guest costs ~40 points above its duty (realxen/README.md): the hand cap on
+  excl and mid's end before late's creation leave late room for its step.
   1. the daemon (on_exit: restore) for ~2.5 minutes, recorder on; on the credit2 host it
      starts with dry_run: true (nothing may be written) and a SIGHUP reload turns it off
   2. SIGTERM: the caps found at start are put back
@@ -18,6 +21,7 @@ from __future__ import annotations
 
 import os
 import re
+import statistics
 import sys
 import time
 
@@ -38,13 +42,15 @@ A_MIN, A_MAX = 20, 100
 TOL = 5.0  # percent points of usage (emulation is noisy)
 INTERVAL = 5
 PRECAP = 90  # set by hand on `steady` before the daemon starts
+EXCL_CAP = 20  # set by hand on `excl`, which viresad must never write
 # `late` steps up this long after its boot (its own clock): on a slow Dom0 the daemon's
 # intervals take 10-20 s, and `late`, at a_min while it is built, needs several to converge
 STEP_AFTER_S = 120
 LATE_DUTY_PCT = 60  # `late`'s demand after its step
 # Pinned, a guest reads ~0.85 of its cap here (issue 14), so usage / c raises the cap by
-# only ~6 % an interval: +10 points take up to this many intervals.
-STEP_INTERVALS = 8
+# only ~6 % an interval; and on a slow Dom0 the daemon's intervals stretch. The scenario
+# ends this many intervals after the step.
+STEP_INTERVALS = 12
 
 
 # VIRESAD_REALXEN_GUARD=probe|off runs the suite with that saturation guard for every guest
@@ -114,6 +120,19 @@ def mean_usage(rows: list[dict], name: str) -> float:
     return sum(vals) / len(vals)
 
 
+def caps_of(rows: list[dict], name: str) -> list[int]:
+    return [r["caps"][name] for r in rows if name in r.get("caps", {})]
+
+
+def held_cap(rows: list[dict], name: str) -> int:
+    """The lowest cap of `name` in rows spanning two intervals or more: the cap held. The
+    saturation guard probes a guest that reads most of its cap (here, pinned ones read ~0.8
+    of it) by raising its cap for one interval, and on this host that is most guests."""
+    caps = caps_of(rows, name)
+    assert caps, f"no caps for {name} in the window"
+    return min(caps)
+
+
 def run_scenario(h: rx.Host) -> dict:
     res: dict = {"scheduler": h.scheduler, "boot_s": h.boot_seconds}
     t = time.monotonic()
@@ -122,6 +141,7 @@ def run_scenario(h: rx.Host) -> dict:
     )
     res["create_s"] = time.monotonic() - t
     h.set_cap("steady", PRECAP)
+    h.set_cap("excl", EXCL_CAP)
     res["caps_before"] = h.caps()
 
     h.start_recorder("rec")
@@ -145,13 +165,13 @@ def run_scenario(h: rx.Host) -> dict:
     # `late` counts STEP_AFTER_S from its boot: `xl create` returns just after it unpauses
     # the guest, and a slow Dom0 takes a minute or more to build it (the step then came
     # before the guest ran when it counted from the creation: CI, 2026-12-24)
+    h.destroy("mid")
+    res["mid_destroyed_t"] = h.now()
     res["late_create_t"] = h.now()
     h.create_guest("late", duty_pct=15, step=(LATE_DUTY_PCT, STEP_AFTER_S))
     up = h.now()
     res["late_created_t"], res["late_step_t"] = up, up + STEP_AFTER_S
-    h.destroy("mid")
-    res["mid_destroyed_t"] = h.now()
-    h.sleep_until(res["late_step_t"] + 12 * INTERVAL)
+    h.sleep_until(res["late_step_t"] + STEP_INTERVALS * INTERVAL)
     res["snap_b"] = consistent_snapshot(h)
     res["metrics_b"] = h.metrics()
     res["snap_b_t"] = h.now()
@@ -197,44 +217,45 @@ def scenario(request):
 
 def test_steady_guests_converge_to_usage_over_c(scenario):
     rows = window(scenario["rows"], scenario["snap_a_t"] - 2 * INTERVAL, scenario["snap_a_t"])
-    _, xl = scenario["snap_a"]
     for name in ("steady", "mid"):
-        u = mean_usage(rows, name)
-        assert abs(xl[name] * C - expected_cap(u) * C) <= TOL, (name, u, xl[name])
+        u, cap = mean_usage(rows, name), held_cap(rows, name)
+        assert abs(cap * C - expected_cap(u) * C) <= TOL, (name, u, caps_of(rows, name))
 
 
 def test_step_up_raises_cap_within_a_few_intervals(scenario):
     rows, ts = scenario["rows"], scenario["late_step_t"]
     # Before: well before the step. A window that ends at the step saw the step already
     # (the guest counts its seconds on its own clock): CI once had caps 25 -> 33 in it.
-    before = [
-        r["caps"]["late"]
-        for r in window(rows, scenario["late_created_t"] + INTERVAL, ts - 3 * INTERVAL)
-        if "late" in r.get("caps", {})
-    ]
+    before_rows = window(rows, scenario["late_created_t"] + INTERVAL, ts - 3 * INTERVAL)
+    before = caps_of(before_rows, "late")
     assert before, "late was not capped before its step"
-    after = [
-        r["caps"]["late"]
-        for r in window(rows, ts - 3 * INTERVAL, ts + STEP_INTERVALS * INTERVAL)
-        if "late" in r.get("caps", {})
-    ]
-    assert max(after) >= max(before) + 10, (before, after)
-    # and it ends at its new usage / c
-    tail = window(rows, scenario["snap_b_t"] - 3 * INTERVAL, scenario["snap_b_t"])
-    u = mean_usage(tail, "late")
-    assert u > 35, f"late's demand did not step up (usage {u:.1f})"
-    _, xl = scenario["snap_b"]
-    assert abs(xl["late"] * C - expected_cap(u) * C) <= TOL, (u, xl["late"])
+    # After: the last two intervals of the STEP_INTERVALS after the step
+    end = ts + STEP_INTERVALS * INTERVAL
+    tail = window(rows, end - 2 * INTERVAL, end)
+    u_before, u_after = mean_usage(before_rows, "late"), mean_usage(tail, "late")
+    # On a slow emulated host each guest costs ~40 points over its duty: the host is nearly
+    # full, and the step from duty 15 to 60 gave late only +9-11 points of usage (2026-12-24).
+    assert u_after >= u_before + 5, f"late's usage did not rise ({u_before:.1f} -> {u_after:.1f})"
+    # the cap held (probes aside: held_cap) rose with the usage, and ends at its usage / c
+    cap = held_cap(tail, "late")
+    rise = cap - statistics.median(before)
+    assert rise >= 0.5 * (u_after - u_before) / C, (
+        u_before,
+        u_after,
+        before,
+        caps_of(tail, "late"),
+    )
+    assert abs(cap * C - expected_cap(u_after) * C) <= TOL, (u_after, caps_of(tail, "late"))
 
 
-def test_domain0_and_excluded_guest_never_capped(scenario):
+def test_domain0_and_excluded_guest_keep_the_caps_they_had(scenario):
     rows = scenario["rows"]  # the dry run, where there is one, included
     # A row's caps can miss a domain (xl listed them while a guest was being created):
     # such a row says nothing about that domain, but most rows must show both.
-    for name in ("Domain-0", "excl"):
+    for name, cap in (("Domain-0", 0), ("excl", EXCL_CAP)):
         seen = [r["caps"][name] for r in rows if name in r.get("caps", {})]
         assert len(seen) > len(rows) // 2, (name, len(seen), len(rows))
-        assert set(seen) == {0}, (name, sorted(set(seen)))
+        assert set(seen) == {cap}, (name, sorted(set(seen)))
     assert "excl" not in rx.parse_metrics(scenario["metrics_b"], "viresad_domain_cap_cpus")
 
 
@@ -256,16 +277,12 @@ def test_guest_created_mid_run_is_controlled(scenario):
     # window that ends at the step can see the step already (as in the step test)
     end = scenario["late_step_t"] - 3 * INTERVAL
     rows = window(scenario["rows"], scenario["late_created_t"], end)
-    caps = [r["caps"]["late"] for r in rows if "late" in r.get("caps", {})]
+    caps = caps_of(rows, "late")
     assert caps and caps[-1] > 0, caps
+    # the last 20 s: two of the daemon's intervals on a slow Dom0 (held_cap)
     tail = window(rows, end - 4 * INTERVAL, end)
-    u = mean_usage(tail, "late")
-    # the lowest cap of the last 20 s (two of the daemon's intervals on a slow Dom0): a
-    # saturation-guard probe (late sits at a_min, reading most of it, or drains the work owed
-    # since its boot) raises a cap for one interval; a cap held above usage / c would fail
-    tail_caps = [r["caps"]["late"] for r in tail if "late" in r.get("caps", {})]
-    assert tail_caps, "no caps for late in the 20 s before the step"
-    assert abs(min(tail_caps) * C - expected_cap(u) * C) <= TOL, (u, tail_caps)
+    u, cap = mean_usage(tail, "late"), held_cap(tail, "late")
+    assert abs(cap * C - expected_cap(u) * C) <= TOL, (u, caps_of(tail, "late"))
 
 
 def test_destroyed_guest_is_dropped(scenario):
@@ -278,7 +295,7 @@ def test_destroyed_guest_is_dropped(scenario):
 def test_on_exit_restore_puts_back_caps_found_at_start(scenario):
     after = scenario["caps_after"]
     assert after["steady"] == PRECAP, after
-    assert after["late"] == 0 and after["excl"] == 0 and after["Domain-0"] == 0, after
+    assert after["late"] == 0 and after["excl"] == EXCL_CAP and after["Domain-0"] == 0, after
     # every write of on_exit done (stop_daemon fails when the daemon outlives 30 s); not a
     # bound on seconds: on a slow Dom0 each xl write took 3-6 s (stop 18.7 s, 2026-12-24)
     assert re.search(r"on_exit restore: (\d+) of \1 domain\(s\) done", scenario["log"])

@@ -61,6 +61,11 @@ def test_largest_rise_first_and_only_what_changed():
     assert w.apply(Config(), infos, [40.0, 90.0, 50.0], [P] * 3)
     assert be.calls == [("set", r["high"], 90), ("set", r["low"], 40)]
     assert w.written == {r["high"], r["low"]}
+    # then the falls, the largest first (the most over-allocated: a budget of one write
+    # spent on a fall of 2 left one of 7 in force, on an emulated Dom0)
+    be.calls.clear()
+    assert w.apply(Config(), infos, [38.0, 60.0, 70.0], [P] * 3)
+    assert be.calls == [("set", r["same"], 70), ("set", r["high"], 60), ("set", r["low"], 38)]
 
 
 def test_a_deferred_write_goes_first_next_interval(monkeypatch):
