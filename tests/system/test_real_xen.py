@@ -40,6 +40,7 @@ if _reason:
 C = 0.8
 A_MIN, A_MAX = 20, 100
 TOL = 5.0  # percent points of usage (emulation is noisy)
+GUARD_MARGIN = 0.05  # guard_margin: the default, which config/host.yaml leaves as it is
 INTERVAL = 5
 PRECAP = 90  # set by hand on `steady` before the daemon starts
 EXCL_CAP = 20  # set by hand on `excl`, which viresad must never write
@@ -63,8 +64,48 @@ def config(dry_run: bool = False, on_exit: str = "restore") -> str:
     return rx.host_config(**settings, **({"guard": GUARD} if GUARD else {}))
 
 
-def expected_cap(usage: float) -> float:
-    return min(A_MAX, max(A_MIN, usage / C))
+def expected_cap(usage: float, divisor: float = C) -> float:
+    return min(A_MAX, max(A_MIN, usage / divisor))
+
+
+def watch_ratios(h: rx.Host, until: float, res: dict) -> None:
+    """Wait until Dom0's time `until`, reading the daemon's learned r's (usage / cap of a
+    pinned interval, viresad_domain_pinned_ratio) about once an interval into res["ratios"]."""
+    while (t := h.now()) < until:
+        try:
+            page = h.metrics()
+            res["ratios"].append((t, rx.parse_metrics(page, "viresad_domain_pinned_ratio")))
+        except rx.HostError:
+            pass
+        time.sleep(min(INTERVAL, max(0.2, until - h.now())))
+
+
+def divisors(scenario: dict, name: str, t0: float, t1: float) -> set[float]:
+    """Every divisor d of allocation = prediction / d that the daemon may have used for `name`
+    in [t0, t1]. The saturation guard's step 5 (viresad/filters/guard.py) allocates
+    x / min(c, r - 2 margin) once r is known: the domain's own learned r, else the host's
+    (the median of the learned ones, recomputed once a minute, NaN while none is learned).
+    On this host pinned guests read ~0.75 of their cap, so a guard that learned r caps a
+    guest at usage / 0.65, not / 0.8 (CI, 2026-12-24: late at 100 for usage 70.7, 30 for
+    18.9)."""
+    pages = scenario["ratios"]
+    seen: set[float | None] = set()
+    for t, ratios in pages:
+        if not t0 - 2 * INTERVAL <= t <= t1 + INTERVAL:
+            continue
+        if name in ratios:
+            seen.add(ratios[name])
+            continue
+        # the host's r as it may have been recomputed in the minute before
+        minute = [r for u, r in pages if t - 14 * INTERVAL <= u <= t]
+        seen |= {statistics.median(r.values()) if r else None for r in minute} or {None}
+    return {C if r is None else min(C, max(r - 2 * GUARD_MARGIN, 0.05)) for r in seen} or {C}
+
+
+def assert_cap_serves(cap: int, usage: float, ds: set[float], detail: object) -> None:
+    """cap is usage / d within TOL points of usage, for one of the divisors `ds`."""
+    off = {d: abs(cap * d - expected_cap(usage, d) * d) for d in sorted(ds)}
+    assert min(off.values()) <= TOL, (cap, usage, off, detail)
 
 
 def wait_for_metrics(h: rx.Host, names: set[str], timeout: float = 420) -> dict[str, float]:
@@ -158,7 +199,8 @@ def run_scenario(h: rx.Host) -> dict:
         res["dry_end_t"] = h.now()
         h.reload_daemon(config(), tag="viresad")
         wait_for_log(h, "reloaded")
-    h.sleep(4 * INTERVAL)  # converge (Dom0's clock: see rx.Host.now)
+    res["ratios"] = []
+    watch_ratios(h, h.now() + 4 * INTERVAL, res)  # converge (Dom0's clock: see rx.Host.now)
     res["snap_a"] = consistent_snapshot(h)
     res["snap_a_t"] = h.now()
 
@@ -171,7 +213,7 @@ def run_scenario(h: rx.Host) -> dict:
     h.create_guest("late", duty_pct=15, step=(LATE_DUTY_PCT, STEP_AFTER_S))
     up = h.now()
     res["late_created_t"], res["late_step_t"] = up, up + STEP_AFTER_S
-    h.sleep_until(res["late_step_t"] + STEP_INTERVALS * INTERVAL)
+    watch_ratios(h, res["late_step_t"] + STEP_INTERVALS * INTERVAL, res)
     res["snap_b"] = consistent_snapshot(h)
     res["metrics_b"] = h.metrics()
     res["snap_b_t"] = h.now()
@@ -216,10 +258,11 @@ def scenario(request):
 
 
 def test_steady_guests_converge_to_usage_over_c(scenario):
-    rows = window(scenario["rows"], scenario["snap_a_t"] - 2 * INTERVAL, scenario["snap_a_t"])
+    t0, t1 = scenario["snap_a_t"] - 2 * INTERVAL, scenario["snap_a_t"]
+    rows = window(scenario["rows"], t0, t1)
     for name in ("steady", "mid"):
         u, cap = mean_usage(rows, name), held_cap(rows, name)
-        assert abs(cap * C - expected_cap(u) * C) <= TOL, (name, u, caps_of(rows, name))
+        assert_cap_serves(cap, u, divisors(scenario, name, t0, t1), (name, caps_of(rows, name)))
 
 
 def test_step_up_raises_cap_within_a_few_intervals(scenario):
@@ -245,7 +288,8 @@ def test_step_up_raises_cap_within_a_few_intervals(scenario):
         before,
         caps_of(tail, "late"),
     )
-    assert abs(cap * C - expected_cap(u_after) * C) <= TOL, (u_after, caps_of(tail, "late"))
+    ds = divisors(scenario, "late", end - 2 * INTERVAL, end)
+    assert_cap_serves(cap, u_after, ds, caps_of(tail, "late"))
 
 
 def test_domain0_and_excluded_guest_keep_the_caps_they_had(scenario):
@@ -282,7 +326,8 @@ def test_guest_created_mid_run_is_controlled(scenario):
     # the last 20 s: two of the daemon's intervals on a slow Dom0 (held_cap)
     tail = window(rows, end - 4 * INTERVAL, end)
     u, cap = mean_usage(tail, "late"), held_cap(tail, "late")
-    assert abs(cap * C - expected_cap(u) * C) <= TOL, (u, caps_of(tail, "late"))
+    ds = divisors(scenario, "late", end - 4 * INTERVAL, end)
+    assert_cap_serves(cap, u, ds, caps_of(tail, "late"))
 
 
 def test_destroyed_guest_is_dropped(scenario):
