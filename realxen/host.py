@@ -348,15 +348,14 @@ class Host:
         one-liner took ~11 s of Dom0's CPU (2026-12-24), and the suite polls it."""
         return self.run(f"busybox wget -q -O - http://{listen}/metrics", timeout=30).stdout
 
-    def start_recorder(self, tag: str = "rec", caps_every_s: float | None = None) -> Path:
-        """Record xentop CPU(%) once a second, and the caps every `caps_every_s` (recorder.py's
-        CAPS_EVERY_S by default), in Dom0 into share/TAG.jsonl."""
+    def start_recorder(self, tag: str = "rec") -> Path:
+        """Record xentop CPU(%) once a second, and the caps every recorder.CAPS_EVERY_S, in
+        Dom0 into share/TAG.jsonl."""
         out = self.share / f"{tag}.jsonl"
         out.unlink(missing_ok=True)
-        every = "" if caps_every_s is None else f" {float(caps_every_s)}"
         res = self.run(
             f"setsid python3 /mnt/host/recorder.py /mnt/host/{tag}.jsonl {self.sched_command}"
-            f"{every} </dev/null >/mnt/host/{tag}.err 2>&1 & echo $!"
+            f" </dev/null >/mnt/host/{tag}.err 2>&1 & echo $!"
         )
         self._recorders[tag] = int(res.stdout.split()[-1])
         return out

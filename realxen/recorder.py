@@ -1,15 +1,15 @@
 #!/usr/bin/env python3
 """Runs in Dom0 (standard library only): the hypervisor's view, once a second, as JSON lines.
 
-    recorder.py OUT.jsonl [xl-sched-command [caps-every-s]]
+    recorder.py OUT.jsonl [xl-sched-command]
 
 Each line: {"t": unix time, "cpu": {name: CPU(%) from `xentop -b -d 1`},
             "caps": {name: cap from `xl sched-credit2` (or the command given)},
             "caps_t": unix time of that listing}.
-"t" is when xentop began printing that frame. The caps are listed every CAPS_EVERY_S
-(default) after a frame arrives, and each row carries the newest listing: a listing per
-second cost Dom0 about 0.65 of a CPU under TCG (2026-12-24), and the daemon changes a cap
-once per 5-s interval. xentop's first frame (all 0.0) is skipped; a dead xentop is restarted.
+"t" is when xentop began printing that frame. The caps are listed every CAPS_EVERY_S after
+a frame arrives, and each row carries the newest listing: a listing per second cost Dom0
+about 0.65 of a CPU under TCG (2026-12-24), and the daemon changes a cap once per 5-s
+interval. xentop's first frame (all 0.0) is skipped; a dead xentop is restarted.
 
 A thread reads xentop and keeps only its newest frame. On a loaded Dom0 one `xl` listing can
 take longer than xentop's period: read in line with the listings, frames queued in the pipe
@@ -124,10 +124,9 @@ def record(fh, newest, caps_of, caps_every_s, rows=None):
 def main():
     out = sys.argv[1]
     sched = sys.argv[2] if len(sys.argv) > 2 else "sched-credit2"
-    caps_every_s = float(sys.argv[3]) if len(sys.argv) > 3 else CAPS_EVERY_S
     newest = Newest(["/usr/sbin/xentop", "-b", "-d", "1"])
     with open(out, "a", buffering=1) as fh:
-        record(fh, newest, lambda: list_caps(sched), caps_every_s)
+        record(fh, newest, lambda: list_caps(sched), CAPS_EVERY_S)
 
 
 if __name__ == "__main__":

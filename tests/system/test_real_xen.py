@@ -77,7 +77,7 @@ def watch_ratios(h: rx.Host, until: float, res: dict) -> None:
             res["ratios"].append((t, rx.parse_metrics(page, "viresad_domain_pinned_ratio")))
         except rx.HostError:
             pass
-        time.sleep(min(INTERVAL, max(0.2, until - h.now())))
+        time.sleep(min(INTERVAL, max(0.2, until - t)))  # each h.now() is a Dom0 command
 
 
 def divisors(scenario: dict, name: str, t0: float, t1: float) -> set[float]:
