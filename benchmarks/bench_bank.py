@@ -38,16 +38,20 @@ def bench_bank(kind: str, n: int, steps: int, usage: np.ndarray) -> float:
     return n * steps / (time.perf_counter() - t0)
 
 
-def bench_guard(kind: str, guard: str, n: int, steps: int, usage: np.ndarray) -> float:
+def bench_guard(
+    kind: str, guard: str, n: int, steps: int, usage: np.ndarray, warm_up: int = 0
+) -> float:
     """ms per bank step with the caps in force and the 1-s spread known (the daemon's call):
-    caps at usage / 0.8 of the interval before, so flat domains sit in the guard's zone."""
+    caps at usage / 0.8 of the interval before, so flat domains sit in the guard's zone.
+    The first `warm_up` intervals (windows filling) are stepped but not timed."""
     bank = SisoBank()
     slots = np.array([bank.add(replace(p, guard=guard)) for p in domain_params(n, kind)])
     std = np.where(np.arange(n) % 2 == 0, 0.0, 5.0)  # half flat (probed), half noisy
     cap = np.full(n, 50.0)
-    t0 = time.perf_counter()
-    for k in range(steps):
-        step = bank.step(slots, usage[k], cap, usage_std=std)
+    for k in range(warm_up + steps):
+        if k == warm_up:
+            t0 = time.perf_counter()
+        step = bank.step(slots, usage[k % len(usage)], cap, usage_std=std)
         cap = np.round(step.allocation)
     return 1000.0 * (time.perf_counter() - t0) / steps
 
@@ -79,12 +83,33 @@ def main() -> None:
     # the saturation guard's cost (issue 14): one step of 10,000 domains, guard off vs probe
     n, steps = 10_000, 50
     usage = np.clip(40 + 15 * rng.standard_normal((steps, n)), 0, 200)
+    step_ms = {}
     for kind in ("kalman", "mcckf", "adaptive"):
         off = min(bench_guard(kind, "off", n, steps, usage) for _ in range(3))
         on = min(bench_guard(kind, "probe", n, steps, usage) for _ in range(3))
+        step_ms[kind] = (off, on)
         print(
             f"guard: {kind:>8} {n} domains, caps known: bank step {off:.2f} ms guard off, "
             f"{on:.2f} ms guard probe ({on / off:.2f}x; best of 3)"
+        )
+    (k_off, k_on), (a_off, a_on) = step_ms["kalman"], step_ms["adaptive"]
+    print(
+        f"cost, first {steps} intervals: adaptive / kalman bank step at {n} domains: "
+        f"{a_off / k_off:.1f}x guard off, {a_on / k_on:.1f}x guard probe"
+    )
+    # steady state (every window full), kalman and adaptive in turn so drift hits both
+    warm_up = FilterParams().error_window + 12
+    best: dict[tuple[str, str], float] = {}
+    for _ in range(5):
+        for guard in ("off", "probe"):
+            for kind in ("kalman", "adaptive"):
+                ms = bench_guard(kind, guard, n, steps, usage, warm_up)
+                best[kind, guard] = min(best.get((kind, guard), ms), ms)
+    for guard in ("off", "probe"):
+        k, a = best["kalman", guard], best["adaptive", guard]
+        print(
+            f"cost, steady state, guard {guard}: bank step at {n} domains kalman {k:.2f} ms, "
+            f"adaptive {a:.2f} ms: {a / k:.1f}x (issue 14's goal: <= 3x; best of 5, in turn)"
         )
 
     day = Path(args.shared) / "data" / "planetlab" / "20110303.csv.gz"

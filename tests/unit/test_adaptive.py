@@ -43,10 +43,11 @@ def test_robust_noise_variance_sees_noise_not_a_step():
     rng = np.random.default_rng(5)
     y = 40 + rng.normal(0, 3.0, size=200)
     y[150:] += 40  # one step
-    z = np.diff(y)[-24:][::-1][None, :]  # newest first, includes the step
-    v = ad.robust_noise_variance(z, np.array([24]), np.array([24]), np.array([1.0]))
+    z = np.diff(y)[-24:][None, :]  # the last 24 differences, the step among them
+    v = ad.robust_noise_variance(z, np.array([24]), np.array([1.0]))
     assert 9.0 * 0.4 < v[0] < 9.0 * 2.0  # about sigma^2 = 9, not the step's 40^2
-    few = ad.robust_noise_variance(z, np.array([2]), np.array([24]), np.array([1.0]))
+    two = np.where(np.arange(24) < 2, z, np.nan)
+    few = ad.robust_noise_variance(two, np.array([2]), np.array([1.0]))
     assert few[0] == 1.0  # fewer than 3 differences: the configured floor
 
 

@@ -40,6 +40,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from viresad.filters.history import History
 from viresad.params import FilterParams
 
 MIN_ERRORS = 5  # errors before the quantile replaces the configured c
@@ -71,26 +72,32 @@ def saturated(
 def row_quantile(values: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Per row, the q-quantile (linear interpolation) of the row's non-NaN values, and their
     count; rows without values give NaN. `q` has one entry per row."""
-    out, count = _row_quantiles(values, np.asarray(q, dtype=float)[None, :])
-    return out[0], count
+    count = np.count_nonzero(~np.isnan(values), axis=1)
+    ordered = np.sort(values, axis=1)  # NaN sorts last
+    return _sorted_quantiles(ordered, count, np.asarray(q, dtype=float)[None, :])[0], count
 
 
-def robust_noise_variance(
-    z_newest_first: np.ndarray, available: np.ndarray, v_window: np.ndarray, v_floor: np.ndarray
-) -> np.ndarray:
-    """Step 3: V from the median absolute deviation of the last v_window differences.
+def robust_noise_variance(z: np.ndarray, count: np.ndarray, v_floor: np.ndarray) -> np.ndarray:
+    """Step 3: V from the median absolute deviation of each row's last v_window differences
+    (`z`, NaN where there are fewer: `count` of them).
 
     For y = level + e with e i.i.d., z = e(k) - e(k-1) has variance 2 var(e), hence the / 2.
-    `available` is how many differences each row has; fewer than 3 gives `v_floor`.
+    Fewer than 3 differences give `v_floor`.
     """
-    n = np.minimum(available, v_window)
-    cols = np.arange(z_newest_first.shape[1])[None, :]
-    z = np.where(cols < n[:, None], z_newest_first, np.nan)
-    half = np.full(len(z), 0.5)
-    median, _ = row_quantile(z, half)
-    mad, _ = row_quantile(np.abs(z - median[:, None]), half)
-    v_hat = (MAD_TO_SIGMA * mad) ** 2 / 2.0
-    return np.where(n >= 3, np.maximum(v_floor, np.nan_to_num(v_hat, nan=0.0)), v_floor)
+    enough = count >= 3
+    if not enough.any():
+        return v_floor
+    v_hat = (MAD_TO_SIGMA * median_absolute_deviation(z, count)) ** 2 / 2.0
+    return np.where(enough, np.maximum(v_floor, np.nan_to_num(v_hat, nan=0.0)), v_floor)
+
+
+def median_absolute_deviation(z: np.ndarray, count: np.ndarray) -> np.ndarray:
+    """Per row, median |z - median(z)| of the row's `count` values (NaN after them), NaN
+    for an empty row."""
+    half = np.full((1, len(z)), 0.5)
+    median = _sorted_quantiles(np.sort(z, axis=1), count, half)[0]
+    deviation = np.abs(z - median[:, None])  # NaN stays NaN and sorts last
+    return _sorted_quantiles(np.sort(deviation, axis=1), count, half)[0]
 
 
 def exceeded(
@@ -107,8 +114,8 @@ def next_debt(debt: np.ndarray, was_exceeded: np.ndarray, target: np.ndarray) ->
 
 
 def choose_c(
-    e_newest_first: np.ndarray,
-    error_window: np.ndarray,
+    e: np.ndarray,
+    count: np.ndarray,
     target: np.ndarray,
     debt: np.ndarray,
     gain: np.ndarray,
@@ -118,11 +125,9 @@ def choose_c(
     c_max: np.ndarray,
 ) -> np.ndarray:
     """Steps 4-5: c(k+1) = x(k+1|k) / (x(k+1|k) + q(k+1)), within [c_min, c_max], from each
-    row's last error_window errors (NaN = none that interval)."""
-    cols = np.arange(e_newest_first.shape[1])[None, :]
-    e = np.where(cols < error_window[:, None], e_newest_first, np.nan)
+    row's last error_window errors `e` (NaN where there are fewer: `count` of them)."""
     levels = np.stack([1.0 - target, np.full(len(e), 0.25), np.full(len(e), 0.75)])
-    (quantile, low, high), count = _row_quantiles(e, levels)
+    quantile, low, high = _sorted_quantiles(np.sort(e, axis=1), count, levels)
     spread = np.maximum(np.nan_to_num(high - low), MIN_SPREAD_PCT)
     wanted = prediction + quantile + gain * spread * debt
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -133,19 +138,20 @@ def choose_c(
     return np.clip(c, c_min, c_max)
 
 
-def _row_quantiles(values: np.ndarray, qs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """row_quantile at several levels (qs: (levels, rows)) from one sort of the rows."""
-    ordered = np.sort(values, axis=1)  # NaN sorts last
-    count = np.count_nonzero(~np.isnan(values), axis=1)
+def _sorted_quantiles(ordered: np.ndarray, count: np.ndarray, qs: np.ndarray) -> np.ndarray:
+    """Linear-interpolation quantiles at levels qs (levels, rows) of each sorted row's first
+    `count` values; NaN for a row without values."""
+    if ordered.shape[1] == 0:
+        return np.full(qs.shape, np.nan)
     last = np.maximum(count - 1, 0)
     pos = qs * last
     lo = np.floor(pos).astype(np.int64)
     hi = np.minimum(lo + 1, last)
-    rows = np.arange(len(values))
-    frac = pos - lo
+    start = np.arange(len(ordered)) * ordered.shape[1]  # each row's first in the flat array
+    flat, frac = ordered.reshape(-1), pos - lo
     with np.errstate(invalid="ignore"):
-        out = ordered[rows, lo] * (1.0 - frac) + ordered[rows, hi] * frac
-    return np.where(count > 0, out, np.nan), count
+        out = flat.take(start + lo) * (1.0 - frac) + flat.take(start + hi) * frac
+    return np.where(count > 0, out, np.nan)
 
 
 def shape_allocation(
@@ -177,7 +183,7 @@ class Inactive:
         self.saturated = np.zeros(len(y), dtype=bool)
         self.y_seen = y
 
-    def noise_variance(self, v: np.ndarray, z_hist: np.ndarray, count: np.ndarray) -> np.ndarray:
+    def noise_variance(self, v: np.ndarray, z: np.ndarray, fresh: np.ndarray) -> np.ndarray:
         return v
 
     def censored(
@@ -211,9 +217,10 @@ class Steps:
     v_max: np.ndarray  # v_ceiling of each domain
     estimate_v: np.ndarray
     error_window: np.ndarray
-    e_hist: np.ndarray  # the bank's e(k) history, newest first, every slot
+    v_hist: History  # the bank's z(k) for step 3, every slot
+    e_hist: History  # the bank's e(k), every slot
     debt: np.ndarray  # the bank's D(k), every slot
-    rows: slice | np.ndarray  # the stepped domains' rows of e_hist and debt
+    rows: slice | np.ndarray  # the stepped domains' rows of the histories and debt
 
     @classmethod
     def start(
@@ -230,7 +237,8 @@ class Steps:
         v_max: np.ndarray,
         estimate_v: np.ndarray,
         error_window: np.ndarray,
-        e_hist: np.ndarray,
+        v_hist: History,
+        e_hist: History,
         debt: np.ndarray,
         rows: slice | np.ndarray,
     ) -> Steps:
@@ -244,12 +252,17 @@ class Steps:
             y, cap_now, par["saturation_margin"], share, par["throttle_threshold"], known
         )
         y_seen = np.where(sat, np.maximum(y, x_prior), y)
-        slot_state = (v_window, v_max, estimate_v, error_window, e_hist, debt, rows)
+        slot_state = (v_window, v_max, estimate_v, error_window, v_hist, e_hist, debt, rows)
         return cls(adaptive, par, cap_now, known, in_force, sat, y_seen, *slot_state)
 
-    def noise_variance(self, v: np.ndarray, z_hist: np.ndarray, count: np.ndarray) -> np.ndarray:
-        """Step 3: V where estimate_v, from the bank's difference history, in [v, v_max]."""
-        v_hat = robust_noise_variance(z_hist, count, self.v_window, v)
+    def noise_variance(self, v: np.ndarray, z: np.ndarray, fresh: np.ndarray) -> np.ndarray:
+        """Step 3: z(k) joins the history where it is a difference (`fresh`: the domain had a
+        usage before); V where estimate_v, from the last v_window of them, in [v, v_max]."""
+        self.v_hist.push(self.rows, z, where=fresh)
+        if not (self.adaptive & self.estimate_v).any():
+            return v
+        z_window, count = self.v_hist.window(self.rows, self.v_window)
+        v_hat = robust_noise_variance(z_window, count, v)
         v_hat = np.maximum(v, np.minimum(v_hat, self.v_max))
         return np.where(self.adaptive & self.estimate_v, v_hat, v)
 
@@ -271,18 +284,15 @@ class Steps:
         """Steps 4-5: e(k) of the prediction made for this interval joins the history, the
         exceedance moves the debt; c(k+1) for x(k+1|k)."""
         p = self.par
-        e_hist = self.e_hist[self.rows]  # a view when rows is a slice
-        e_hist[:, 1:] = e_hist[:, :-1]
-        e_hist[:, 0] = y - x_prior
+        self.e_hist.push(self.rows, y - x_prior)
+        errors, count = self.e_hist.window(self.rows, self.error_window)
         over = exceeded(y, self.in_force, self.cap_known, self.saturated)
         debt = next_debt(self.debt[self.rows], over, p["target_exceedance"])
         debt = np.where(self.adaptive, debt, 0.0)
         self.debt[self.rows] = debt
-        if not isinstance(self.rows, slice):
-            self.e_hist[self.rows] = e_hist
         chosen = choose_c(
-            e_hist,
-            self.error_window,
+            errors,
+            count,
             p["target_exceedance"],
             debt,
             p["calibration_gain"],

@@ -32,6 +32,7 @@ from viresad.allocation import allocate
 from viresad.filters import adaptive as ad
 from viresad.filters import guard as gd
 from viresad.filters.guard import Guard, GuardStep
+from viresad.filters.history import History
 from viresad.filters.noise import mimo_process_noise, siso_w
 from viresad.params import ADAPTIVE, EQUATIONS, FilterParams, GroupSpec
 
@@ -146,9 +147,10 @@ class SisoBank:
     def __init__(self, capacity: int = 16) -> None:
         self._size = 0
         self._free: list[int] = []
-        self._tmax = 2  # columns of z_hist: the longest window or v_window in use
-        self._emax = 1  # columns of e_hist: the longest error_window in use
+        self._tmax = 2  # columns of z_hist: the longest window in use
         self._alloc_arrays(max(capacity, 1))
+        self.v_hist = History(self.capacity, 0)  # adaptive's differences: longest v_window
+        self.e_hist = History(self.capacity, 0)  # adaptive's errors: longest error_window
         self.guard = Guard(self.capacity)
 
     def _alloc_arrays(self, cap: int) -> None:
@@ -157,7 +159,7 @@ class SisoBank:
         self.equations_index = np.zeros(cap, dtype=np.int8)  # into params.EQUATIONS
         self.fixed_w = np.zeros(cap, dtype=bool)  # process_noise: fixed
         self.window = np.full(cap, 2, dtype=np.int64)
-        self.z_len = np.full(cap, 2, dtype=np.int64)  # differences kept: window, or v_window
+        self.z_len = np.full(cap, 2, dtype=np.int64)  # differences kept: window
         self.clamp = np.zeros(cap, dtype=bool)
         self.floor = np.zeros(cap, dtype=bool)
         self.adaptive = np.zeros(cap, dtype=bool)
@@ -165,7 +167,6 @@ class SisoBank:
         self.v_window = np.full(cap, 3, dtype=np.int64)
         self.v_max = np.full(cap, np.inf)
         self.error_window = np.full(cap, 5, dtype=np.int64)
-        self.e_hist = np.full((cap, self._emax), np.nan)  # adaptive's errors, newest first
         self.debt = np.zeros(cap)  # adaptive's D(k)
         self.par = {name: f() for name in self._PARAM_FIELDS}
         self.p_post, self.x_prior, self.p_prior = f(), f(), f()
@@ -176,12 +177,14 @@ class SisoBank:
         self.in_use = np.zeros(cap, dtype=bool)
         self.guard_on = np.zeros(cap, dtype=bool)
 
-    def _grow(self, cap: int, tmax: int, emax: int) -> None:
+    def _grow(self, cap: int, tmax: int, vmax: int, emax: int) -> None:
         old = {k: v for k, v in vars(self).items() if isinstance(v, np.ndarray)}
         old_par = self.par
         n_old = len(self.filter_index)
-        self._tmax, self._emax = tmax, emax
+        self._tmax = tmax
         self._alloc_arrays(cap)
+        self.v_hist = self.v_hist.grown(cap, vmax)
+        self.e_hist = self.e_hist.grown(cap, emax)
         for name, arr in old.items():
             new = getattr(self, name)
             if arr.ndim == 2:  # the histories: more columns, the old ones first
@@ -211,11 +214,13 @@ class SisoBank:
         while n and int(slot.max()) >= need_cap:
             need_cap = max(1, 2 * need_cap)
         is_adaptive = params.filter == ADAPTIVE
-        z_len = max(params.window, params.v_window if is_adaptive else 0)
+        z_len = params.window
         need_t = max(self._tmax, z_len)
-        need_e = max(self._emax, params.error_window if is_adaptive else 0)
-        if need_cap != self.capacity or need_t != self._tmax or need_e != self._emax:
-            self._grow(need_cap, need_t, need_e)
+        need_v = max(self.v_hist.width, params.v_window if is_adaptive else 0)
+        need_e = max(self.e_hist.width, params.error_window if is_adaptive else 0)
+        widths = (self._tmax, self.v_hist.width, self.e_hist.width)
+        if need_cap != self.capacity or (need_t, need_v, need_e) != widths:
+            self._grow(need_cap, need_t, need_v, need_e)
         self.filter_index[slot] = filters.PAPER_FILTERS.index(params.predicting)
         self.equations_index[slot] = EQUATIONS.index(params.equations)
         self.fixed_w[slot] = params.process_noise == "fixed"
@@ -254,7 +259,8 @@ class SisoBank:
         self.z_count[slot] = 0
         self.z_hist[slot] = 0.0
         self.y_prev[slot] = 0.0
-        self.e_hist[slot] = np.nan
+        self.v_hist.reset(slot)
+        self.e_hist.reset(slot)
         self.debt[slot] = 0.0
         self.guard.reset(slot)
         self.alloc[slot] = allocate(
@@ -290,9 +296,10 @@ class SisoBank:
         y_seen = adapt.y_seen  # what the filters are given
 
         # 1. noise: z(k) joins the history; W(k) by eq. (variance), W0 until T z's exist
+        fresh = self.has_prev[s].copy()  # z(k) is a difference (not the first usage)
         z_hist, count = self._push_difference(s, y_seen)
         w = siso_w(z_hist, count, window, p["w0"], self.fixed_w[s])
-        v = adapt.noise_variance(p["v"], z_hist, count)  # adaptive.py step 3
+        v = adapt.noise_variance(p["v"], z_hist[:, 0], fresh)  # adaptive.py step 3
 
         # 2. update (a censored measurement teaches nothing), then the model's range of x
         x, p_post, gain = siso_update(
@@ -358,6 +365,7 @@ class SisoBank:
             v_max=self.v_max[s],
             estimate_v=self.estimate_v[s],
             error_window=self.error_window[s],
+            v_hist=self.v_hist,
             e_hist=self.e_hist,
             debt=self.debt,
             rows=s,

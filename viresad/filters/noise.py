@@ -23,7 +23,7 @@ def siso_process_noise(z_newest_first: np.ndarray, window: np.ndarray) -> np.nda
     Rounding can make mean(z^2) - mean(z)^2 slightly negative; it is clipped at 0.
     """
     t = window.astype(float)
-    z = z_newest_first
+    z = z_newest_first[:, : int(window.max())] if len(window) else z_newest_first
     if z.shape[1] > window.min():
         z = np.where(np.arange(z.shape[1])[None, :] < window[:, None], z, 0.0)
     mean = z.sum(axis=1) / t
