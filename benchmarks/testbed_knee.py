@@ -17,8 +17,10 @@ Written to OUT: knee.csv (one row per point, rewritten after each point so an in
 sweep keeps its points; --resume keeps the points of an earlier sweep and runs only the
 missing counts), knee.png (mRT with the SLO line and the knee; throughput and usage per
 tier) and machine.json (the machine, its speed probe before the sweep, the knee, the
-scale): viresad.lab.testbed.calibration. The campaign uses the newest calibration whose
-probe matches the machine it runs on (and makes one when none does).
+scale, and the confirmation point at the knee run after the sweep):
+viresad.lab.testbed.calibration. The campaign takes the first calibration whose knee a
+confirmation point holds on the machine it runs on, those made at its probe first (and
+makes one when none does).
 """
 
 from __future__ import annotations

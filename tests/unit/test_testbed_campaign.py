@@ -4,6 +4,8 @@ No testbed run: the runs' JSON files are written here as a finished run leaves t
 
 from __future__ import annotations
 
+import csv
+import io
 import json
 import math
 import os
@@ -161,7 +163,7 @@ def fake_campaign(monkeypatch, tmp_path, max_runs, interrupt_at=None, probes=Non
     monkeypatch.setattr("viresad.lab.testbed.run.testbed_unavailable_reason", lambda: None)
     cal = write_calibration(tmp_path / "cal", 945.0, calibration.Speed(2.0, 1.0))
     args = ["--out", str(tmp_path / "out"), "--duration-s", "60", "--max-runs", str(max_runs)]
-    args += ["--calibration", str(cal)]
+    args += ["--calibration", str(cal), "--no-confirm"]
     if probes is None:
         args.append("--no-probe")
     else:
@@ -344,7 +346,79 @@ def test_read_find_and_the_knee_of_a_sweep(tmp_path):
         calibration.read(old)
 
 
-def test_choose_calibration_sweeps_when_none_fits(tmp_path, monkeypatch):
+SWEEP = "clients,mrt_s,started,quiet\n800,0.2,t1,True\n900,0.4,t2,True\n1000,1.0,t3,True\n"
+
+
+def fake_measure(monkeypatch, mrt_at: dict[int, float]) -> list[int]:
+    """calibration.measure without a testbed: the point's mRT from `mrt_at` (by clients);
+    returns the client counts measured, in turn."""
+    measured: list[int] = []
+
+    def measure(clients, duration_s=90.0, warmup_s=30.0, seed=1, cpu_shares=None, say=print):
+        measured.append(clients)
+        return {
+            "clients": clients,
+            "mrt_s": mrt_at[clients],
+            "throughput_rps": 100.0,
+            "web_usage_pct": 80.0,
+            "db_usage_pct": 20.0,
+            "load_1m": 0.1,
+            "quiet": True,
+            "started": f"m{len(measured)}",
+        }
+
+    monkeypatch.setattr(calibration, "measure", measure)
+    return measured
+
+
+def test_the_confirmation_band_is_the_sweeps_mrt_ten_percent_either_side_of_the_knee():
+    points = list(csv.DictReader(io.StringIO(SWEEP)))
+    knee_clients = calibration.knee_of(points)  # 0.5 s between 900 (0.4) and 1000 (1.0)
+    assert knee_clients == pytest.approx(916.67, abs=0.01)
+    low, high = calibration.band(points, knee_clients)
+    assert low == pytest.approx(0.2 + 0.2 * (825.0 - 800) / 100)  # at 0.9 x the knee
+    assert high == pytest.approx(1.0)  # 1.1 x the knee is past the last point: its mRT
+    check = calibration.Confirmation(917, 0.6, low, high)
+    assert check.holds and "holds" in check.text()
+    assert not calibration.Confirmation(917, 1.3, low, high).holds  # the knee moved down
+    assert not calibration.Confirmation(917, 0.2, low, high).holds  # or up
+
+
+def test_choose_calibration_confirms_in_turn_and_sweeps_when_none_holds(tmp_path, monkeypatch):
+    """This machine's probe matches `a` (tried first, though older); its knee does not hold
+    (mRT 2.0 s at it), `b`'s does: b's runs, and both confirmations are kept."""
+    here = calibration.Speed(1.45, 0.5)
+    for name, knee_clients, speed, made in (
+        ("a", 917.0, calibration.Speed(1.44, 0.5), "2026-12-18"),
+        ("b", 1000.0, calibration.Speed(2.9, 0.55), "2026-12-24"),
+        ("c", 1100.0, calibration.Speed(2.9, 0.55), "2026-12-23"),
+    ):
+        folder = write_calibration(tmp_path / name, knee_clients, speed, made)
+        (folder / "knee.csv").write_text(SWEEP.replace("1000,1.0", "1200,1.0"))
+    measured = fake_measure(monkeypatch, {917: 2.0, 1000: 0.6, 1100: 0.6})
+    said: list[str] = []
+    cal = campaign.choose_calibration(None, tmp_path, here, said.append)
+    assert cal.folder == str(tmp_path / "b") and measured == [917, 1000]
+    assert [c.holds for c in calibration.read(tmp_path / "a").confirmations] == [False]
+    assert [c.mrt_s for c in calibration.read(tmp_path / "b").confirmations] == [0.6]
+    assert cal.confirmations == calibration.read(tmp_path / "b").confirmations
+    assert any("does not hold" in line for line in said)
+    # none holds among the first MAX_CONFIRMS: a new sweep, and c is never tried
+    made = []
+
+    def fake_calibrate(folder, say):
+        made.append(folder)
+        return calibration.Calibration(str(folder), 880.0)
+
+    monkeypatch.setattr(calibration, "calibrate", fake_calibrate)
+    measured = fake_measure(monkeypatch, {917: 2.0, 1000: 3.0, 1100: 0.6})
+    cal = campaign.choose_calibration(None, tmp_path, here, said.append)
+    assert cal.knee_clients == 880.0 and made[0].parent == tmp_path
+    assert measured == [917, 1000] and campaign.MAX_CONFIRMS == 2
+    assert "none holds; sweeping into" in said[-1] and "db 1.45 ms" in said[-1]
+
+
+def test_choose_calibration_without_confirmation_takes_the_probes_or_sweeps(tmp_path, monkeypatch):
     said: list[str] = []
     write_calibration(tmp_path / "a", 1200.0, calibration.Speed(1.44, 0.5))
     made = []
@@ -355,12 +429,21 @@ def test_choose_calibration_sweeps_when_none_fits(tmp_path, monkeypatch):
 
     monkeypatch.setattr(calibration, "calibrate", fake_calibrate)
     here = calibration.Speed(2.9, 0.55)
-    cal = campaign.choose_calibration(None, tmp_path, here, said.append)
+    cal = campaign.choose_calibration(None, tmp_path, here, said.append, confirm=False)
     assert cal.knee_clients == 880.0 and made[0].parent == tmp_path
-    assert "no calibration under" in said[0] and "db 2.90 ms" in said[0]
-    # given explicitly, a calibration of another machine is used, with a warning
+    assert "none; sweeping into" in said[0] and "db 2.90 ms" in said[0]
+    cal = campaign.choose_calibration(
+        None, tmp_path, calibration.Speed(1.5, 0.5), said.append, False
+    )
+    assert cal.knee_clients == 1200.0
+    # given explicitly, a calibration of another machine is used, with warnings
+    (tmp_path / "a" / "knee.csv").write_text(SWEEP)
+    measured = fake_measure(monkeypatch, {1200: 5.0})
     cal = campaign.choose_calibration(str(tmp_path / "a"), tmp_path, here, said.append)
-    assert cal.knee_clients == 1200.0 and "is not the calibration's" in said[-1]
+    assert cal.knee_clients == 1200.0 and measured == [1200]
+    assert any("is not the calibration's" in line for line in said[-5:])
+    assert "does not hold on this machine" in said[-1]
+    assert len(calibration.read(tmp_path / "a").confirmations) == 1  # kept all the same
 
 
 def test_report_names_each_runs_calibration(tmp_path):
@@ -390,6 +473,9 @@ def test_report_names_each_runs_calibration(tmp_path):
 
 
 def test_calibrate_writes_machine_json_and_refuses_a_moving_machine(tmp_path, monkeypatch):
+    """A sweep is kept when a point at its knee, measured after it, lands within its band;
+    the probe before it is kept too, whatever the probe after it says."""
+
     def fake_sweep(out, clients, say, **_):
         points = [
             {"clients": n, "mrt_s": m, "started": f"t{n}"} for n, m in ((800, 0.2), (900, 0.8))
@@ -399,13 +485,16 @@ def test_calibrate_writes_machine_json_and_refuses_a_moving_machine(tmp_path, mo
 
     monkeypatch.setattr(calibration, "sweep", fake_sweep)
     monkeypatch.setattr(calibration, "plot", lambda *a: True)
-    probes = iter([(2.9, 0.55), (3.0, 0.56), (2.9, 0.55), (4.0, 0.56)])
+    probes = iter([(2.9, 0.55), (4.0, 0.8), (2.9, 0.55), (2.9, 0.55)])
     monkeypatch.setattr(calibration, "probe", lambda: calibration.Speed(*next(probes)))
+    measured = fake_measure(monkeypatch, {850: 0.45})
     cal = calibration.calibrate(tmp_path / "c", say=lambda _m: None)
     assert cal.knee_clients == pytest.approx(850.0) and cal.made == "t800"
+    assert measured == [850] and cal.confirmations[0].holds
     again = calibration.read(tmp_path / "c")
     assert again == cal and again.speed == calibration.Speed(2.9, 0.55)
-    with pytest.raises(ValueError, match="speed moved during the sweep"):
+    fake_measure(monkeypatch, {850: 1.5})  # the knee moved below 0.9 x 850 during the sweep
+    with pytest.raises(ValueError, match=r"the knee moved during the sweep: mRT 1\.500 s"):
         calibration.calibrate(tmp_path / "d", say=lambda _m: None)
     assert not (tmp_path / "d" / "machine.json").exists()
 

@@ -14,8 +14,14 @@ and `machine.json` (the machine, the speed probe made with the sweep, the knee, 
   no clients; the app's render cost off), the server backend's CPU per request from /proc
   and the app's own. Two machines of the same kind here differed by 2x in the database's
   figure (2026-12-18: 1.44 ms per request; 2026-12-24: 2.90 ms), and a run's SLO obedience
-  with them (0.84 and 0.27, same run, same seed): a calibration holds only where the probe
-  gives what it gave with the sweep (`Speed.matches`).
+  with them (0.84 and 0.27, same run, same seed). But on a third machine the probe moved
+  by up to 1.9x from one probe to the next while two sweeps found the same knee: the probe
+  says which calibration to try first, it does not decide (docs/testbed/README.md).
+- `confirm`: one static point at the calibration's knee. The calibration holds when its
+  mRT lies within the sweep's own mRT at (1 - CONFIRM_SHARE) and (1 + CONFIRM_SHARE) x the
+  knee, i.e. the knee has not moved by more than that share. A sweep is confirmed at its end
+  (the machine's speed did not move during it) and a campaign confirms its calibration
+  before the first run.
 """
 
 from __future__ import annotations
@@ -28,7 +34,7 @@ import platform
 import random
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -48,6 +54,9 @@ PAST_KNEE_POINTS = 2
 # A probe within this share of the calibration's (each figure) is the same machine; the
 # probe repeats to a few % on one machine (docs/testbed/README.md, "Calibration").
 SPEED_TOLERANCE = 0.15
+# The confirmation point at the knee holds when the knee has moved by at most this share
+# (its mRT within the sweep's at 0.9 and 1.1 x the knee: 0.32-1.17 s on 2026-12-24's).
+CONFIRM_SHARE = 0.1
 FIELDS = (
     "clients",
     "mrt_s",
@@ -216,6 +225,54 @@ def plot(path: Path, points: list[dict[str, object]], knee_clients: float, title
     return True
 
 
+def measure(
+    clients: int,
+    duration_s: float = SWEEP_DURATION_S,
+    warmup_s: float = SWEEP_WARMUP_S,
+    seed: int = 1,
+    cpu_shares: int | None = None,
+    say: Callable[[str], None] = print,
+) -> dict[str, object]:
+    """One point of the sweep: a static testbed run with `clients` throughout, its figures
+    after the warm-up and the machine's quiet check before it (knee.csv's FIELDS)."""
+    from viresad.lab.testbed.run import run_testbed
+
+    q = quiet.check()
+    if not q.quiet:
+        say(f"  warning: machine not quiet: {'; '.join(q.warnings)}")
+    started = quiet.timestamp()
+    res = run_testbed(
+        "static",
+        "wl1",
+        seed,
+        paper_params(),
+        duration_s=duration_s,
+        static_clients=clients,
+        cpu_shares=cpu_shares,
+    )
+    return {
+        "clients": clients,
+        **point(res.rows, warmup_s),
+        "failed_requests": res.failed_requests,
+        "duration_s": duration_s,
+        "warmup_s": warmup_s,
+        "seed": seed,
+        "cpu_shares": cpu_shares or "",
+        "load_1m": q.load_avg[0],
+        "load_5m": q.load_avg[1],
+        "quiet": q.quiet,
+        "warnings": "; ".join(q.warnings),
+        "started": started,
+    }
+
+
+def point_text(p: dict[str, object]) -> str:
+    return (
+        f"{p['clients']} clients: mRT {p['mrt_s']:.3f} s, {p['throughput_rps']:.1f} req/s, "
+        f"web {p['web_usage_pct']:.1f} %, db {p['db_usage_pct']:.1f} %, load {p['load_1m']:.2f}"
+    )
+
+
 def sweep(
     out: Path,
     clients: Sequence[int] = SWEEP_CLIENTS,
@@ -229,8 +286,6 @@ def sweep(
 ) -> list[dict[str, object]]:
     """The static-client sweep into OUT/knee.csv (rewritten after each point, so an
     interrupted sweep keeps its points; `resume` runs only the counts not there yet)."""
-    from viresad.lab.testbed.run import run_testbed
-
     out.mkdir(parents=True, exist_ok=True)
     csv_path = out / "knee.csv"
     points = read_points(csv_path) if resume else []
@@ -238,43 +293,12 @@ def sweep(
     todo = [n for n in clients if n not in have]
     t_start = time.monotonic()
     for k, n in enumerate(todo):
-        q = quiet.check()
-        if not q.quiet:
-            say(f"  warning: machine not quiet: {'; '.join(q.warnings)}")
-        started = quiet.timestamp()
-        res = run_testbed(
-            "static",
-            "wl1",
-            seed,
-            paper_params(),
-            duration_s=duration_s,
-            static_clients=n,
-            cpu_shares=cpu_shares,
-        )
-        p: dict[str, object] = {
-            "clients": n,
-            **point(res.rows, warmup_s),
-            "failed_requests": res.failed_requests,
-            "duration_s": duration_s,
-            "warmup_s": warmup_s,
-            "seed": seed,
-            "cpu_shares": cpu_shares or "",
-            "load_1m": q.load_avg[0],
-            "load_5m": q.load_avg[1],
-            "quiet": q.quiet,
-            "warnings": "; ".join(q.warnings),
-            "started": started,
-        }
+        p = measure(n, duration_s, warmup_s, seed, cpu_shares, say)
         points.append(p)
         write_points(csv_path, points)
         elapsed = time.monotonic() - t_start
         eta = elapsed / (k + 1) * (len(todo) - k - 1)
-        say(
-            f"[{k + 1}/{len(todo)}] {n} clients: mRT {p['mrt_s']:.3f} s, "
-            f"{p['throughput_rps']:.1f} req/s, web {p['web_usage_pct']:.1f} %, "
-            f"db {p['db_usage_pct']:.1f} %, load {q.load_avg[0]:.2f}, "
-            f"elapsed {elapsed:.0f} s, ETA {eta:.0f} s"
-        )
+        say(f"[{k + 1}/{len(todo)}] {point_text(p)}, elapsed {elapsed:.0f} s, ETA {eta:.0f} s")
         if past_knee(points, n):
             say(f"  the SLO is missed at {PAST_KNEE_POINTS} counts up to {n}: the knee is found")
             break
@@ -298,6 +322,30 @@ def past_knee(points: Sequence[dict[str, object]], upto: float) -> bool:
 
 
 @dataclass(frozen=True)
+class Confirmation:
+    """One static point at a calibration's knee (`confirm`), against the sweep's band."""
+
+    clients: int
+    mrt_s: float
+    low_s: float  # the sweep's mRT at (1 - CONFIRM_SHARE) x the knee
+    high_s: float  # and at (1 + CONFIRM_SHARE) x the knee
+    time: str = ""
+    quiet: bool = True
+
+    @property
+    def holds(self) -> bool:
+        return self.low_s <= self.mrt_s <= self.high_s
+
+    def text(self) -> str:
+        verdict = "holds" if self.holds else "does not hold"
+        return (
+            f"mRT {self.mrt_s:.3f} s at {self.clients} clients; the sweep's "
+            f"{self.low_s:.3f}-{self.high_s:.3f} s within {CONFIRM_SHARE:.0%} of its knee: "
+            f"{verdict}"
+        )
+
+
+@dataclass(frozen=True)
 class Calibration:
     """A calibration folder's figures (module docstring)."""
 
@@ -306,6 +354,7 @@ class Calibration:
     machine: str = ""
     speed: Speed | None = None  # None: made before the probe existed (any machine's)
     made: str = ""
+    confirmations: tuple[Confirmation, ...] = ()  # oldest first
 
     @property
     def scale(self) -> float:
@@ -327,7 +376,15 @@ def read(folder: Path) -> Calibration:
         data = json.loads(meta.read_text(encoding="utf-8"))
         speed = Speed(**data["speed"]) if data.get("speed") else None
         knee_clients = float(data["knee_clients"])
-        return Calibration(str(folder), knee_clients, data.get("machine", ""), speed, data["made"])
+        confirmations = tuple(Confirmation(**c) for c in data.get("confirmations", ()))
+        return Calibration(
+            str(folder),
+            knee_clients,
+            data.get("machine", ""),
+            speed,
+            data["made"],
+            confirmations,
+        )
     points = read_points(folder / "knee.csv")
     knee_clients = knee_of(points) if points else math.nan
     if not math.isfinite(knee_clients):
@@ -336,17 +393,62 @@ def read(folder: Path) -> Calibration:
     return Calibration(str(folder), knee_clients, made=made)
 
 
-def find(root: Path, speed: Speed) -> Calibration | None:
-    """The newest calibration under `root` (its subfolders) whose probe `speed` matches."""
+def band(points: Sequence[dict[str, object]], knee_clients: float) -> tuple[float, float]:
+    """The sweep's mRT at (1 -/+ CONFIRM_SHARE) x the knee, linear between its points as
+    the knee is (np.interp: the end points beyond them)."""
+    curve = sorted((float(p["clients"]), float(p["mrt_s"])) for p in points)  # type: ignore[arg-type]
+    n, mrt = [c for c, _ in curve], [m for _, m in curve]
+    low, high = ((1 - CONFIRM_SHARE) * knee_clients, (1 + CONFIRM_SHARE) * knee_clients)
+    return float(np.interp(low, n, mrt)), float(np.interp(high, n, mrt))
+
+
+def confirm(
+    cal: Calibration,
+    points: Sequence[dict[str, object]] | None = None,
+    say: Callable[[str], None] = print,
+    **measure_args: object,
+) -> Confirmation:
+    """One static point at the calibration's knee against its sweep's band (module
+    docstring); `points`: the sweep, else its knee.csv (ValueError without one). Nothing
+    is written."""
+    if points is None:
+        points = read_points(Path(cal.folder) / "knee.csv")
+    if not points:
+        raise ValueError(f"{cal.folder}: no knee.csv to confirm the knee against")
+    low_s, high_s = band(points, cal.knee_clients)
+    clients = round(cal.knee_clients)
+    say(f"confirming the knee of {cal.folder}: {clients} clients")
+    p = measure(clients, say=say, **measure_args)  # type: ignore[arg-type]
+    say(f"  {point_text(p)}")
+    return Confirmation(
+        clients, float(p["mrt_s"]), low_s, high_s, str(p["started"]), bool(p["quiet"])
+    )
+
+
+def confirmed(cal: Calibration, check: Confirmation) -> Calibration:
+    """The calibration with `check` added to its machine.json."""
+    kept = replace(cal, confirmations=(*cal.confirmations, check))
+    kept.write()
+    return kept
+
+
+def candidates(root: Path, speed: Speed) -> list[Calibration]:
+    """Every calibration under `root` (its subfolders' machine.json), in the order to try
+    them: those whose probe `speed` matches first, each group newest first."""
     found = []
     for meta in root.glob("*/machine.json"):
         try:
-            cal = read(meta.parent)
+            found.append(read(meta.parent))
         except (OSError, ValueError, KeyError, TypeError):
             continue
-        if cal.speed is not None and speed.matches(cal.speed):
-            found.append(cal)
-    return max(found, key=lambda c: c.made, default=None)
+    found.sort(key=lambda c: c.made, reverse=True)
+    return sorted(found, key=lambda c: not (c.speed is not None and speed.matches(c.speed)))
+
+
+def find(root: Path, speed: Speed) -> Calibration | None:
+    """The newest calibration under `root` whose probe `speed` matches."""
+    first = next(iter(candidates(root, speed)), None)
+    return first if first is not None and first.speed and speed.matches(first.speed) else None
 
 
 def calibrate(
@@ -355,13 +457,12 @@ def calibrate(
     say: Callable[[str], None] = print,
     **sweep_args: object,
 ) -> Calibration:
-    """Probe, sweep, probe again; machine.json and knee.png in `out`. ValueError when the
-    sweep finds no knee (widen `clients`) or the machine's speed moved during it."""
+    """Probe, sweep, confirm the knee, probe again; machine.json and knee.png in `out`.
+    ValueError when the sweep finds no knee (widen `clients`) or the confirmation at its
+    end does not hold (the machine's speed moved during the sweep): then no machine.json."""
     before = probe()
     say(f"speed before the sweep: {before.text()}")
     points = sweep(out, clients, say=say, **sweep_args)  # type: ignore[arg-type]
-    after = probe()
-    say(f"speed after the sweep: {after.text()}")
     knee_clients = knee_of(points)
     title = (
         f"testbed knee {knee_clients:.0f} clients (paper {PAPER_KNEE_CLIENTS}): scale "
@@ -370,13 +471,18 @@ def calibrate(
     plot(out / "knee.png", points, knee_clients, title)
     if not math.isfinite(knee_clients):
         raise ValueError(f"{out}: the sweep's mRT never crosses 0.5 s: widen the client counts")
-    if not after.matches(before):
-        raise ValueError(
-            f"the machine's speed moved during the sweep: {before.text()}, then {after.text()}"
-        )
     cal = Calibration(
         str(out), knee_clients, machine(), before, min(str(p["started"]) for p in points)
     )
-    cal.write()
+    measure_args = {k: v for k, v in sweep_args.items() if k in MEASURE_ARGS}
+    check = confirm(cal, points, say=say, **measure_args)
+    after = probe()
+    say(f"speed after the sweep: {after.text()}")
+    if not check.holds:
+        raise ValueError(f"the knee moved during the sweep: {check.text()}")
+    cal = confirmed(cal, check)
     say(title)
     return cal
+
+
+MEASURE_ARGS = ("duration_s", "warmup_s", "seed", "cpu_shares")

@@ -24,9 +24,11 @@ machine logs the warnings and keeps them in its JSON.
 
 The clients are the paper's times the knee of the machine the runs are made on over the
 paper's 1,350 (viresad.lab.testbed.calibration): at its start the runner probes the
-machine's speed and takes the newest calibration under `--calibrations` made at that speed
-(or `--calibration DIR`), else sweeps one first. Each run is probed before it starts; a
-probe off the calibration's is warned about; both go to the run's record. A calibration
+machine's speed and tries the calibrations under `--calibrations`, those made at that speed
+first, newest first: it takes the first whose knee a confirmation point at the knee holds
+(`choose_calibration`; or `--calibration DIR`), else sweeps one first. Each run is probed
+before it starts; a probe off the calibration's is warned about; both go to the run's
+record, and the confirmation to the calibration's machine.json. A calibration
 whose sweep was made on a busy machine or with raised cpu.shares is warned about at the
 start and noted in every run's record.
 
@@ -81,6 +83,7 @@ DEFAULT_DURATION_S = 250.0  # the paper's experiment
 # Per run besides the workload: quiet check ~3 s, set-up 2-4.3 s (the database reused),
 # tear-down ~1-2 s, the outputs ~2 s (docs/testbed/README.md, "Campaign").
 RUN_OVERHEAD_S = 15.0
+MAX_CONFIRMS = 2  # calibrations confirmed at the start before a new sweep
 SPREAD_METRICS = (
     ("CR", lambda s: s.completed_requests),
     ("web alloc %", lambda s: s.allocation_pct["web"]),
@@ -175,10 +178,21 @@ def calibration_warning(folder: Path) -> str | None:
 
 
 def choose_calibration(
-    given: str | None, root: Path, speed: calibration.Speed, say: Callable[[str], None]
+    given: str | None,
+    root: Path,
+    speed: calibration.Speed,
+    say: Callable[[str], None],
+    confirm: bool = True,
 ) -> calibration.Calibration:
-    """`given` (a calibration folder) if any; else the newest under `root` made on a machine
-    of this speed; else a new one, swept now into root/DATE-TIME (~15 min)."""
+    """The calibration the campaign's runs are made at.
+
+    `given` (a folder) is used whatever its confirmation point says (a warning when it does
+    not hold). Else root's calibrations are tried in turn, those made at this machine's
+    probe first, newest first: the first whose knee a confirmation point holds, of at most
+    MAX_CONFIRMS (~100 s each). Else a new one, swept now into root/DATE-TIME (~15 min).
+    Without `confirm` (smoke tests) the newest made at this probe is taken unconfirmed.
+    Each confirmation joins its calibration's machine.json.
+    """
     if given:
         cal = calibration.read(Path(given))
         if cal.speed is not None and not speed.matches(cal.speed):
@@ -186,12 +200,32 @@ def choose_calibration(
                 f"warning: this machine ({speed.text()}) is not the calibration's "
                 f"({cal.speed.text()}, {cal.folder})"
             )
+        if confirm:
+            check = calibration.confirm(cal, say=say)
+            say(f"  {check.text()}")
+            if not check.holds:
+                say(f"warning: the knee of {cal.folder} does not hold on this machine")
+            cal = calibration.confirmed(cal, check)
         return cal
-    found = calibration.find(root, speed)
-    if found is not None:
-        return found
+    if not confirm:
+        found = calibration.find(root, speed)
+        tried: list[calibration.Calibration] = [] if found is None else [found]
+    else:
+        tried = calibration.candidates(root, speed)[:MAX_CONFIRMS]
+    for cal in tried:
+        if not confirm:
+            return cal
+        check = calibration.confirm(cal, say=say)
+        say(f"  {check.text()}")
+        cal = calibration.confirmed(cal, check)
+        if check.holds:
+            return cal
     folder = root / time.strftime("%Y-%m-%d-%H%M")
-    say(f"no calibration under {root} for this machine ({speed.text()}): sweeping into {folder}")
+    why = "none holds" if tried else "none"
+    say(
+        f"calibrations under {root} for this machine ({speed.text()}): {why}; "
+        f"sweeping into {folder}"
+    )
     return calibration.calibrate(folder, say=say)
 
 
@@ -556,6 +590,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--no-probe", action="store_true", help="no speed probe before each run (smoke tests)"
     )
+    ap.add_argument(
+        "--no-confirm",
+        action="store_true",
+        help="take the calibration without a confirmation point at its knee (smoke tests)",
+    )
     ap.add_argument("--dry-run", action="store_true", help="list the plan and its duration")
     ap.add_argument("--report", action="store_true", help="aggregate into OUT/report.md")
     args = ap.parse_args(argv)
@@ -604,6 +643,7 @@ def main(argv: list[str] | None = None) -> int:
                     Path(args.calibrations),
                     speed or calibration.Speed(math.nan, math.nan),
                     say,
+                    confirm=not args.no_confirm,
                 )
             except (ValueError, OSError, KeyError, TypeError) as exc:
                 say(f"no calibration: {exc}")
