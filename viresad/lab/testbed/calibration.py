@@ -51,12 +51,15 @@ SWEEP_WARMUP_S = 30.0
 PROBE_REQUESTS = 1000
 # The sweep stops once this many counts in a row miss the SLO (the knee is behind them).
 PAST_KNEE_POINTS = 2
-# A probe within this share of the calibration's (each figure) is the same machine; the
-# probe repeats to a few % on one machine (docs/testbed/README.md, "Calibration").
+# A probe within this share of the calibration's (each figure) is tried first; the probe
+# repeated to a few % on one machine and moved by up to 1.9x on another
+# (docs/testbed/README.md, "Calibration").
 SPEED_TOLERANCE = 0.15
-# The confirmation point at the knee holds when the knee has moved by at most this share
-# (its mRT within the sweep's at 0.9 and 1.1 x the knee: 0.32-1.17 s on 2026-12-24's).
+# The confirmation point at the knee holds when the knee has moved by at most this share:
+# its mRT within the sweep's at 0.9 and 1.1 x the knee (0.056-1.243 s for
+# calibration/2026-12-24-1710, whose knee is steep; 0.318-1.173 s for 2026-12-24-1056).
 CONFIRM_SHARE = 0.1
+MEASURE_ARGS = ("duration_s", "warmup_s", "seed", "cpu_shares")  # sweep's, for `measure`
 FIELDS = (
     "clients",
     "mrt_s",
@@ -483,6 +486,3 @@ def calibrate(
     cal = confirmed(cal, check)
     say(title)
     return cal
-
-
-MEASURE_ARGS = ("duration_s", "warmup_s", "seed", "cpu_shares")
