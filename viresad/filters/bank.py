@@ -159,7 +159,6 @@ class SisoBank:
         self.equations_index = np.zeros(cap, dtype=np.int8)  # into params.EQUATIONS
         self.fixed_w = np.zeros(cap, dtype=bool)  # process_noise: fixed
         self.window = np.full(cap, 2, dtype=np.int64)
-        self.z_len = np.full(cap, 2, dtype=np.int64)  # differences kept: window
         self.clamp = np.zeros(cap, dtype=bool)
         self.floor = np.zeros(cap, dtype=bool)
         self.adaptive = np.zeros(cap, dtype=bool)
@@ -214,8 +213,7 @@ class SisoBank:
         while n and int(slot.max()) >= need_cap:
             need_cap = max(1, 2 * need_cap)
         is_adaptive = params.filter == ADAPTIVE
-        z_len = params.window
-        need_t = max(self._tmax, z_len)
+        need_t = max(self._tmax, params.window)
         need_v = max(self.v_hist.width, params.v_window if is_adaptive else 0)
         need_e = max(self.e_hist.width, params.error_window if is_adaptive else 0)
         widths = (self._tmax, self.v_hist.width, self.e_hist.width)
@@ -225,7 +223,6 @@ class SisoBank:
         self.equations_index[slot] = EQUATIONS.index(params.equations)
         self.fixed_w[slot] = params.process_noise == "fixed"
         self.window[slot] = params.window
-        self.z_len[slot] = z_len
         self.clamp[slot] = params.clamp_state
         self.floor[slot] = params.floor_at_usage
         self.adaptive[slot] = is_adaptive
@@ -384,10 +381,10 @@ class SisoBank:
         z_hist[:, 1:] = z_hist[:, :-1]
         z_hist[:, 0] = z
         count = np.minimum(self.z_count[s] + has_prev, self._tmax)
-        z_len = self.z_len[s]
-        short = np.flatnonzero(z_len < self._tmax)
+        window = self.window[s]
+        short = np.flatnonzero(window < self._tmax)
         if len(short):  # forget what just left the longest window a domain uses
-            z_hist[short, z_len[short]] = 0.0
+            z_hist[short, window[short]] = 0.0
         if not isinstance(s, slice):  # fancy indexing made a copy
             self.z_hist[s] = z_hist
         self.z_count[s] = count
