@@ -207,14 +207,14 @@ def choose_calibration(
                 say(f"warning: the knee of {cal.folder} does not hold on this machine")
             cal = calibration.confirmed(cal, check)
         return cal
+    tried: list[calibration.Calibration] = []
     if not confirm:
         found = calibration.find(root, speed)
-        tried: list[calibration.Calibration] = [] if found is None else [found]
+        if found is not None:
+            return found
     else:
         tried = calibration.candidates(root, speed)[:MAX_CONFIRMS]
     for cal in tried:
-        if not confirm:
-            return cal
         check = calibration.confirm(cal, say=say)
         say(f"  {check.text()}")
         cal = calibration.confirmed(cal, check)
