@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import statistics
 import sys
 import time
 from pathlib import Path
@@ -83,14 +84,29 @@ def run_one(h: rx.Host, filt: str, base: int, high: int, lead_s: float) -> list[
     return out
 
 
-def step_lags(rows: list[dict], high: int) -> list[int]:
-    """Per step up, the intervals until usage reached 0.9 x the new demand (-1: never)."""
+def step_lags(rows: list[dict], high: float, key: str = "usage") -> list[int]:
+    """Per step up, the intervals until `key` (usage, or the cap: issue 14's step lag)
+    reached 0.9 x the new demand `high` (-1: never)."""
     lags = []
     for a, b in HIGH:
         after = [r for r in rows if a <= r["interval"] < b]
-        hit = [r["interval"] - a for r in after if r["usage"] >= 0.9 * high]
+        hit = [r["interval"] - a for r in after if r[key] >= 0.9 * high]
         lags.append(hit[0] if hit else -1)
     return lags
+
+
+def measured_high(results: dict[str, list[dict]], high: int) -> float:
+    """The guest's own demand in the high phases: the median usage of its high intervals
+    below 0.9 x the cap, over every run. A guest below its cap has no backlog, so there it
+    uses what it asks for. An emulated guest need not read its nominal duty (at a nominal
+    60 %, one host read 63.5 %, another 81.3 %). Without such an interval, the nominal."""
+    free = [
+        r["usage"]
+        for rows in results.values()
+        for r in rows
+        if r["demand_nominal"] == high and r["usage"] < 0.9 * r["cap"]
+    ]
+    return statistics.median(free) if free else float(high)
 
 
 def read_rows(path: Path) -> list[dict]:
@@ -144,6 +160,8 @@ def main(argv=None) -> int:
                     w.writeheader()
                     w.writerows(rows)
                 print(f"{filt}: {len(rows)} intervals, {time.monotonic() - t:.0f} s", flush=True)
+    demand = measured_high(results, a.high)
+    print(f"the guest's demand in the high phases, measured: {demand:.1f} % (nominal {a.high})")
     summary = []
     for filt, rows in results.items():
         su, sc = sum(r["usage"] for r in rows), sum(r["cap"] for r in rows)
@@ -157,6 +175,8 @@ def main(argv=None) -> int:
                 "seconds_at_cap": sum(r["seconds_at_cap"] for r in rows),
                 "seconds": sum(r["seconds"] for r in rows),
                 "step_lag_intervals": " ".join(str(n) for n in step_lags(rows, a.high)),
+                "demand_high_measured": round(demand, 2),
+                "cap_lag_intervals": " ".join(str(n) for n in step_lags(rows, demand, "cap")),
             }
         )
     with open(out / "wl1-summary.csv", "w", newline="") as fh:
