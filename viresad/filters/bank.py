@@ -294,7 +294,7 @@ class SisoBank:
 
         # 1. noise: z(k) joins the history; W(k) by eq. (variance), W0 until T z's exist
         fresh = self.has_prev[s].copy()  # z(k) is a difference (not the first usage)
-        z_hist, count = self._push_difference(s, y_seen)
+        z_hist, count = self._push_difference(s, y_seen, window)
         w = siso_w(z_hist, count, window, p["w0"], self.fixed_w[s])
         v = adapt.noise_variance(p["v"], z_hist[:, 0], fresh)  # adaptive.py step 3
 
@@ -369,19 +369,18 @@ class SisoBank:
         )
 
     def _push_difference(
-        self, s: slice | np.ndarray, y: np.ndarray
+        self, s: slice | np.ndarray, y: np.ndarray, window: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray]:
-        """z(k) = y(k) - y(k-1) into each row's history (newest first); returns the rows and
-        how many differences each has. A domain without a previous measurement shifts in
-        z = 0 (its history is all zeros after reset, and W = W0 until it has T differences,
-        so this is inert)."""
+        """z(k) = y(k) - y(k-1) into each row's history (newest first; `window`: the rows'
+        T, as step read it); returns the rows and how many differences each has. A domain
+        without a previous measurement shifts in z = 0 (its history is all zeros after
+        reset, and W = W0 until it has T differences, so this is inert)."""
         has_prev = self.has_prev[s]
         z_hist = self.z_hist[s]
         z = np.where(has_prev, y - self.y_prev[s], 0.0)
         z_hist[:, 1:] = z_hist[:, :-1]
         z_hist[:, 0] = z
         count = np.minimum(self.z_count[s] + has_prev, self._tmax)
-        window = self.window[s]
         short = np.flatnonzero(window < self._tmax)
         if len(short):  # forget what just left the longest window a domain uses
             z_hist[short, window[short]] = 0.0
