@@ -29,7 +29,7 @@ controller:
   # filter: adaptive only (viresad's controller; docs/research.md)
   predictor: kalman           # adaptive: the paper's filter that predicts
   estimate_v: true            # adaptive: V from the recent spread of usage, never below `v`
-  v_window: 24                # adaptive: usage differences behind the V estimate [intervals]
+  v_window: 24                # adaptive: memory of the online V estimate (its step: 2 / v_window) [intervals]
   target_exceedance: 0.05     # adaptive: wanted share of intervals whose usage exceeds the allocation
   error_window: 48            # adaptive: prediction errors behind the headroom (their 1 - target quantile) [intervals]
   calibration_gain: 1         # adaptive: headroom added per exceedance beyond the target, in interquartile ranges of the errors (0: the window's quantile alone)

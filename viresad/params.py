@@ -102,7 +102,7 @@ class FilterParams:
     estimate_v: bool = setting(True, "adaptive: V from the recent spread of usage, never below `v`")
     v_window: int = setting(
         24,
-        "adaptive: usage differences behind the V estimate",
+        "adaptive: memory of the online V estimate (its step: 2 / v_window)",
         unit="intervals",
         minimum=3,
         maximum=MAX_WINDOW,

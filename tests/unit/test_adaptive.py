@@ -39,16 +39,46 @@ def test_row_quantile_matches_numpy_with_missing_values():
             assert np.isnan(got[i])
 
 
-def test_robust_noise_variance_sees_noise_not_a_step():
+def tracked_v(y: np.ndarray, v_window: int = 24, v: float = 1.0) -> np.ndarray:
+    """Step 3's V after each difference of `y`, tracked from the start as the bank does."""
+    center, mad = np.zeros(1), ad.mad_floor(np.array([v]))
+    eta = np.array([ad.SPREAD_RATE / v_window])
+    out = []
+    for z in np.diff(y):
+        center, mad = ad.track_deviation(center, mad, np.array([z]), eta, ad.mad_floor(v))
+        out.append(ad.noise_from_deviation(mad, np.array([v]), np.array([np.inf]))[0])
+    return np.array(out)
+
+
+def test_tracked_noise_variance_sees_noise_not_a_step():
     rng = np.random.default_rng(5)
-    y = 40 + rng.normal(0, 3.0, size=200)
-    y[150:] += 40  # one step
-    z = np.diff(y)[-24:][None, :]  # the last 24 differences, the step among them
-    v = ad.robust_noise_variance(z, np.array([24]), np.array([1.0]))
-    assert 9.0 * 0.4 < v[0] < 9.0 * 2.0  # about sigma^2 = 9, not the step's 40^2
-    two = np.where(np.arange(24) < 2, z, np.nan)
-    few = ad.robust_noise_variance(two, np.array([2]), np.array([1.0]))
-    assert few[0] == 1.0  # fewer than 3 differences: the configured floor
+    y = 40 + rng.normal(0, 3.0, size=400)
+    y[300:] += 40  # one step
+    v = tracked_v(y)
+    assert 9.0 * 0.5 < np.median(v[100:298]) < 9.0 * 2.0  # about sigma^2 = 9
+    # the step's difference (40) moves V by at most e^(2 eta), not to 40^2
+    assert v[299] <= v[298] * np.exp(2 * 2 * ad.SPREAD_RATE / 24) * 1.000001
+    assert v[-1] < 9.0 * 2.0
+
+
+def test_tracked_noise_variance_learns_more_noise_within_two_windows():
+    rng = np.random.default_rng(8)
+    sigma = np.where(np.arange(300) < 100, 1.0, 6.0)
+    v = tracked_v(40 + sigma * rng.normal(size=300))
+    later = v[100 + 2 * 24 :]
+    assert 36.0 * 0.5 < np.median(later) < 36.0 * 2.0
+
+
+def test_tracked_noise_variance_follows_a_trend_not_its_slope():
+    """A steady climb of 3 % per interval is a moving level: V stays near the noise's."""
+    rng = np.random.default_rng(9)
+    v = tracked_v(20 + 3.0 * np.arange(300) + rng.normal(0, 1.0, size=300))
+    assert np.median(v[100:]) < 3.0  # sigma^2 = 1; the slope's 3^2 = 9 would be above
+
+
+def test_tracked_noise_variance_starts_and_stays_at_v_without_noise():
+    for v in (1.0, 4.0):  # the MAD at its floor gives V = v (to rounding)
+        assert tracked_v(np.full(50, 30.0), v=v) == pytest.approx(np.full(49, v), rel=1e-12)
 
 
 def test_saturated_domain_is_not_believed_and_grows_fast():

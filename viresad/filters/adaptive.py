@@ -10,10 +10,16 @@ interval k, per domain (aligned arrays, percent of one pCPU):
                 (without a cap, as in the replay of an uncapped trace, y(k) is the demand).
 2. censoring    when s(k), y(k) is only a lower bound on demand: bank.py skips the filter's
                 update, x(k|k) = max(x(k|k-1), y(k)) and P(k|k) = P(k|k-1) (nothing learnt).
-3. noise V      with estimate_v, V(k) = max(v, (1.4826 MAD(z))^2 / 2) over the last v_window
-                differences z = y(k) - y(k-1): the spread of y about a slowly moving level.
-                MAD ignores the few large z of a step, which W of eq. (variance) still sees,
-                so the gain stays near 1 across a step and drops where usage is noisy.
+3. noise V      with estimate_v, V(k) = max(v, (1.4826 MAD(k))^2 / 2), MAD(k) the median
+                absolute deviation of the differences z = y(k) - y(k-1), tracked online: the
+                spread of y about a slowly moving level. With eta = 2 / v_window,
+                  d(k) = |z(k) - m(k-1)|,   m(k) = m(k-1) + eta MAD(k-1) sign(z(k) - m(k-1)),
+                  MAD(k) = max(MAD(k-1) exp(eta sign(d(k) - MAD(k-1))), MAD_floor(v)),
+                from m = 0 and the MAD at which V = v (the frugal streaming median, Ma,
+                Muthukrishnan & Sandler 2013, on a log scale for the MAD). A step's one large
+                z moves the MAD by e^eta only, while W of eq. (variance) still sees it, so
+                the gain stays near 1 across a step and drops where usage is noisy; its
+                cost is O(1) per domain, where a window's median needs a sort.
 4. headroom     conformal, additive: e(k) = y(k) - x(k|k-1), the error of the prediction made
                 for interval k (a lower bound when saturated), joins the last error_window
                 e's; an exceedance is usage above the allocation in force (where the cap is
@@ -50,6 +56,8 @@ MIN_SPREAD_PCT = 1.0  # the debt's unit: an IQR of at least 1 % (integer-percent
 CREDIT = 1.0
 DEBT = 5.0
 MAD_TO_SIGMA = 1.4826  # MAD of a normal distribution x this = its standard deviation
+SPREAD_RATE = 2.0  # step 3: eta = SPREAD_RATE / v_window, a factor e^2 per v_window
+MIN_MAD_PCT = 0.01  # step 3: a tracked MAD never falls below this, so it can grow again
 HINF_V_SHARE = 0.9  # an estimated V stays below 0.9 / theta: H-infinity needs theta V < 1
 
 
@@ -77,27 +85,27 @@ def row_quantile(values: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndar
     return _sorted_quantiles(ordered, count, np.asarray(q, dtype=float)[None, :])[0], count
 
 
-def robust_noise_variance(z: np.ndarray, count: np.ndarray, v_floor: np.ndarray) -> np.ndarray:
-    """Step 3: V from the median absolute deviation of each row's last v_window differences
-    (`z`, NaN where there are fewer: `count` of them).
-
-    For y = level + e with e i.i.d., z = e(k) - e(k-1) has variance 2 var(e), hence the / 2.
-    Fewer than 3 differences give `v_floor`.
-    """
-    enough = count >= 3
-    if not enough.any():
-        return v_floor
-    v_hat = (MAD_TO_SIGMA * median_absolute_deviation(z, count)) ** 2 / 2.0
-    return np.where(enough, np.maximum(v_floor, np.nan_to_num(v_hat, nan=0.0)), v_floor)
+def track_deviation(
+    center: np.ndarray, mad: np.ndarray, z: np.ndarray, eta: np.ndarray, mad_floor: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Step 3's online median m and median absolute deviation of the differences `z`: one
+    interval's move of each, by eta (in units of the MAD for m, on a log scale for the MAD)."""
+    deviation = np.abs(z - center)
+    center = center + eta * mad * np.sign(z - center)
+    mad = np.maximum(mad * np.exp(eta * np.sign(deviation - mad)), mad_floor)
+    return center, mad
 
 
-def median_absolute_deviation(z: np.ndarray, count: np.ndarray) -> np.ndarray:
-    """Per row, median |z - median(z)| of the row's `count` values (NaN after them), NaN
-    for an empty row."""
-    half = np.full((1, len(z)), 0.5)
-    median = _sorted_quantiles(np.sort(z, axis=1), count, half)[0]
-    deviation = np.abs(z - median[:, None])  # NaN stays NaN and sorts last
-    return _sorted_quantiles(np.sort(deviation, axis=1), count, half)[0]
+def mad_floor(v: np.ndarray | float) -> np.ndarray:
+    """Step 3's least MAD: the one at which the estimate is V = v (below it V = v anyway),
+    and never below MIN_MAD_PCT, so that a tracked MAD can always grow again."""
+    return np.maximum(np.sqrt(2.0 * np.asarray(v, dtype=float)) / MAD_TO_SIGMA, MIN_MAD_PCT)
+
+
+def noise_from_deviation(mad: np.ndarray, v: np.ndarray, v_max: np.ndarray) -> np.ndarray:
+    """Step 3's V = (1.4826 MAD)^2 / 2 within [v, v_max]: for y = level + e with e i.i.d.,
+    z = e(k) - e(k-1) has variance 2 var(e), hence the / 2."""
+    return np.maximum(v, np.minimum((MAD_TO_SIGMA * mad) ** 2 / 2.0, v_max))
 
 
 def exceeded(
@@ -217,7 +225,8 @@ class Steps:
     v_max: np.ndarray  # v_ceiling of each domain
     estimate_v: np.ndarray
     error_window: np.ndarray
-    v_hist: History  # the bank's z(k) for step 3, every slot
+    z_center: np.ndarray  # the bank's m(k) for step 3, every slot
+    z_mad: np.ndarray  # the bank's MAD(k) for step 3, every slot
     e_hist: History  # the bank's e(k), every slot
     debt: np.ndarray  # the bank's D(k), every slot
     rows: slice | np.ndarray  # the stepped domains' rows of the histories and debt
@@ -237,7 +246,8 @@ class Steps:
         v_max: np.ndarray,
         estimate_v: np.ndarray,
         error_window: np.ndarray,
-        v_hist: History,
+        z_center: np.ndarray,
+        z_mad: np.ndarray,
         e_hist: History,
         debt: np.ndarray,
         rows: slice | np.ndarray,
@@ -252,19 +262,33 @@ class Steps:
             y, cap_now, par["saturation_margin"], share, par["throttle_threshold"], known
         )
         y_seen = np.where(sat, np.maximum(y, x_prior), y)
-        slot_state = (v_window, v_max, estimate_v, error_window, v_hist, e_hist, debt, rows)
+        slot_state = (
+            v_window,
+            v_max,
+            estimate_v,
+            error_window,
+            z_center,
+            z_mad,
+            e_hist,
+            debt,
+            rows,
+        )
         return cls(adaptive, par, cap_now, known, in_force, sat, y_seen, *slot_state)
 
     def noise_variance(self, v: np.ndarray, z: np.ndarray, fresh: np.ndarray) -> np.ndarray:
-        """Step 3: z(k) joins the history where it is a difference (`fresh`: the domain had a
-        usage before); V where estimate_v, from the last v_window of them, in [v, v_max]."""
-        self.v_hist.push(self.rows, z, where=fresh)
-        if not (self.adaptive & self.estimate_v).any():
+        """Step 3: z(k) moves the tracked median and MAD where it is a difference (`fresh`:
+        the domain had a usage before); V where estimate_v, from the MAD, in [v, v_max]."""
+        estimating = self.adaptive & self.estimate_v
+        if not estimating.any():
             return v
-        z_window, count = self.v_hist.window(self.rows, self.v_window)
-        v_hat = robust_noise_variance(z_window, count, v)
-        v_hat = np.maximum(v, np.minimum(v_hat, self.v_max))
-        return np.where(self.adaptive & self.estimate_v, v_hat, v)
+        center, mad = self.z_center[self.rows], self.z_mad[self.rows]
+        eta = SPREAD_RATE / self.v_window
+        moved_center, moved_mad = track_deviation(center, mad, z, eta, mad_floor(v))
+        moving = estimating & fresh
+        mad = np.where(moving, moved_mad, mad)
+        self.z_center[self.rows] = np.where(moving, moved_center, center)
+        self.z_mad[self.rows] = mad
+        return np.where(estimating, noise_from_deviation(mad, v, self.v_max), v)
 
     def censored(
         self, x: np.ndarray, p_post: np.ndarray, gain: np.ndarray, p_prior: np.ndarray

@@ -149,7 +149,6 @@ class SisoBank:
         self._free: list[int] = []
         self._tmax = 2  # columns of z_hist: the longest window in use
         self._alloc_arrays(max(capacity, 1))
-        self.v_hist = History(self.capacity, 0)  # adaptive's differences: longest v_window
         self.e_hist = History(self.capacity, 0)  # adaptive's errors: longest error_window
         self.guard = Guard(self.capacity)
 
@@ -167,6 +166,7 @@ class SisoBank:
         self.v_max = np.full(cap, np.inf)
         self.error_window = np.full(cap, 5, dtype=np.int64)
         self.debt = np.zeros(cap)  # adaptive's D(k)
+        self.z_center, self.z_mad = f(), f()  # adaptive's tracked median and MAD of z
         self.par = {name: f() for name in self._PARAM_FIELDS}
         self.p_post, self.x_prior, self.p_prior = f(), f(), f()
         self.y_prev, self.alloc = f(), f()
@@ -176,13 +176,12 @@ class SisoBank:
         self.in_use = np.zeros(cap, dtype=bool)
         self.guard_on = np.zeros(cap, dtype=bool)
 
-    def _grow(self, cap: int, tmax: int, vmax: int, emax: int) -> None:
+    def _grow(self, cap: int, tmax: int, emax: int) -> None:
         old = {k: v for k, v in vars(self).items() if isinstance(v, np.ndarray)}
         old_par = self.par
         n_old = len(self.filter_index)
         self._tmax = tmax
         self._alloc_arrays(cap)
-        self.v_hist = self.v_hist.grown(cap, vmax)
         self.e_hist = self.e_hist.grown(cap, emax)
         for name, arr in old.items():
             new = getattr(self, name)
@@ -214,11 +213,10 @@ class SisoBank:
             need_cap = max(1, 2 * need_cap)
         is_adaptive = params.filter == ADAPTIVE
         need_t = max(self._tmax, params.window)
-        need_v = max(self.v_hist.width, params.v_window if is_adaptive else 0)
         need_e = max(self.e_hist.width, params.error_window if is_adaptive else 0)
-        widths = (self._tmax, self.v_hist.width, self.e_hist.width)
-        if need_cap != self.capacity or (need_t, need_v, need_e) != widths:
-            self._grow(need_cap, need_t, need_v, need_e)
+        widths = (self._tmax, self.e_hist.width)
+        if need_cap != self.capacity or (need_t, need_e) != widths:
+            self._grow(need_cap, need_t, need_e)
         self.filter_index[slot] = filters.PAPER_FILTERS.index(params.predicting)
         self.equations_index[slot] = EQUATIONS.index(params.equations)
         self.fixed_w[slot] = params.process_noise == "fixed"
@@ -256,7 +254,8 @@ class SisoBank:
         self.z_count[slot] = 0
         self.z_hist[slot] = 0.0
         self.y_prev[slot] = 0.0
-        self.v_hist.reset(slot)
+        self.z_center[slot] = 0.0
+        self.z_mad[slot] = ad.mad_floor(p["v"][slot])
         self.e_hist.reset(slot)
         self.debt[slot] = 0.0
         self.guard.reset(slot)
@@ -362,7 +361,8 @@ class SisoBank:
             v_max=self.v_max[s],
             estimate_v=self.estimate_v[s],
             error_window=self.error_window[s],
-            v_hist=self.v_hist,
+            z_center=self.z_center,
+            z_mad=self.z_mad,
             e_hist=self.e_hist,
             debt=self.debt,
             rows=s,

@@ -1,7 +1,7 @@
 """Per-domain histories of the last few values, one row per bank slot, as ring buffers.
 
-adaptive.py's statistics (a window's quantiles, its median absolute deviation) do not depend
-on the order of the values, so a new value overwrites the oldest in place instead of
+adaptive.py's headroom (the quantiles of a window of errors) does not depend on the order
+of the values, so a new value overwrites the oldest in place instead of
 shifting the whole row: at 10,000 domains and 48 values the shift cost more than the sort.
 Empty places hold NaN (a pushed value is never NaN: the bank starts a domain over instead).
 Rows fill from column 0, so a row that has never wrapped has its NaNs at its end and as many

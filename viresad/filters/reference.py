@@ -10,7 +10,6 @@ measures the bank's speed-up over a loop of these.
 from __future__ import annotations
 
 import math
-import statistics
 from dataclasses import replace
 
 from viresad.filters.adaptive import (
@@ -19,7 +18,9 @@ from viresad.filters.adaptive import (
     HINF_V_SHARE,
     MAD_TO_SIGMA,
     MIN_ERRORS,
+    MIN_MAD_PCT,
     MIN_SPREAD_PCT,
+    SPREAD_RATE,
 )
 from viresad.params import ADAPTIVE, FilterParams
 
@@ -31,6 +32,10 @@ def _quantile(values: list[float], q: float) -> float:
     lo = math.floor(pos)
     hi = min(lo + 1, len(ordered) - 1)
     return ordered[lo] * (1 - (pos - lo)) + ordered[hi] * (pos - lo)
+
+
+def _sign(x: float) -> float:
+    return (x > 0) - (x < 0)
 
 
 class ScalarFilter:
@@ -46,6 +51,9 @@ class ScalarFilter:
         self.allocation = min(max(self.x_prior / params.c, params.a_min), params.a_max)
         self.e: list[float] = []  # adaptive: e(k) = y(k) - x(k|k-1), newest first
         self.debt = 0.0  # adaptive: D(k)
+        self.z_center = 0.0  # adaptive: m(k), the tracked median of z
+        self.mad_floor = max(math.sqrt(2 * params.v) / MAD_TO_SIGMA, MIN_MAD_PCT)
+        self.mad = self.mad_floor  # adaptive: MAD(k), the tracked MAD of z
         self.c = params.c
         self.saturated = False
 
@@ -68,8 +76,16 @@ class ScalarFilter:
             y = max(y, self.x_prior)
         # 1. noise, eq. (variance)
         if self.y_prev is not None:
-            self.z.append(y - self.y_prev)
-            self.z = self.z[-max(p.window, p.v_window if adaptive else 0) :]
+            z = y - self.y_prev
+            self.z.append(z)
+            self.z = self.z[-p.window :]
+            if adaptive and p.estimate_v:  # step 3: the tracked median and MAD move
+                eta = SPREAD_RATE / p.v_window
+                deviation = abs(z - self.z_center)
+                self.z_center += eta * self.mad * _sign(z - self.z_center)
+                self.mad = max(
+                    self.mad * math.exp(eta * _sign(deviation - self.mad)), self.mad_floor
+                )
         if len(self.z) >= p.window and p.process_noise == "window":
             t = p.window
             zw = self.z[-t:]
@@ -79,11 +95,8 @@ class ScalarFilter:
         else:
             w = p.w0
         pp, v = self.P_prior, p.v
-        if adaptive and p.estimate_v and len(self.z) >= 3:
-            recent = self.z[-p.v_window :]
-            med = statistics.median(recent)
-            mad = statistics.median(abs(z - med) for z in recent)
-            v = max(p.v, (MAD_TO_SIGMA * mad) ** 2 / 2)
+        if adaptive and p.estimate_v:
+            v = max(p.v, (MAD_TO_SIGMA * self.mad) ** 2 / 2)
             if p.predictor == "hinf" and p.theta > 0:
                 v = max(p.v, min(v, HINF_V_SHARE / p.theta))
         # 2. update
