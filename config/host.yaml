@@ -46,6 +46,7 @@ controller:
   guard_margin: 0.05          # guard: usage >= (1 - margin) x cap is pinned; a probe is followed when usage rises by margin x the old cap
   guard_flat: 0.05            # guard: 1-s samples with a std-dev <= min(this, 0.002) x cap, two intervals running, count as pinned
   guard_growth: 1.5           # guard: a probe's next cap >= growth x the cap in force
+  guard_reflex_polls: 0       # guard: 1-s polls running at the cap after which the cap rises by guard_growth at once, within the interval (0, the default: only at the interval's end; reflex.py) [polls]
 
 # Per-guest overrides, by xl domain name.
 domains: {}

@@ -297,10 +297,37 @@ class CapWriter:
         params: Sequence[FilterParams],
     ) -> bool:
         """Validate each domain's cap and write those that need it. Returns success."""
+        return self._apply(config, infos, allocation_pct, params, rises_only=False)
+
+    def raise_now(
+        self,
+        config: Config,
+        infos: Sequence[DomainInfo],
+        allocation_pct: Sequence[float],
+        params: Sequence[FilterParams],
+        budget_s: float,
+    ) -> bool:
+        """Within the interval (the guard's reflex, reflex.py): write the caps that rise over
+        a known cap in force, validated as apply's, within budget_s. What does not fit is
+        dropped, not deferred: the interval's end decides the caps again. Returns success."""
+        budget_end = time.monotonic() + budget_s
+        return self._apply(config, infos, allocation_pct, params, rises_only=True, until=budget_end)
+
+    def _apply(
+        self,
+        config: Config,
+        infos: Sequence[DomainInfo],
+        allocation_pct: Sequence[float] | np.ndarray,
+        params: Sequence[FilterParams],
+        *,
+        rises_only: bool,
+        until: float | None = None,
+    ) -> bool:
         ok = True
         pending: list[tuple[float, DomainInfo, int]] = []
         for info, alloc, p in zip(infos, allocation_pct, params, strict=True):
-            if info.ref.name in self.hands_off:
+            current = self.in_force.get(info.ref)
+            if info.ref.name in self.hands_off or (rises_only and not current):
                 continue
             cap = min(to_cap(float(alloc), p.a_min, p.a_max), 100 * info.max_vcpus)
             problem = cap_problem(cap, p.a_min, p.a_max, info.max_vcpus)
@@ -310,11 +337,14 @@ class CapWriter:
                 self.errors.rate_limited(
                     "set_cap", "refused", f"{info.ref.name}: not written: {problem}"
                 )
+            elif rises_only and current is not None and cap <= current:
+                continue  # the reflex never lowers a cap: the interval's end does
             elif self._needs_write(config, info, cap, p.a_min, p.a_max):
-                current = self.in_force.get(info.ref)
                 rise = float("inf") if current is None else cap - current
                 pending.append((rise, info, cap))
-        return self._write(config, pending) and ok
+        if rises_only and not pending:
+            return ok
+        return self._write(config, pending, until, defer=not rises_only) and ok
 
     def _needs_write(
         self, config: Config, info: DomainInfo, cap: int, a_min: float, a_max: float
@@ -387,9 +417,15 @@ class CapWriter:
             )
         return True
 
-    def _write(self, config: Config, pending: list[tuple[float, DomainInfo, int]]) -> bool:
+    def _write(
+        self,
+        config: Config,
+        pending: list[tuple[float, DomainInfo, int]],
+        budget_end: float | None = None,
+        defer: bool = True,
+    ) -> bool:
         """Write caps, the longest deferred first, then rises before falls, each the largest
-        first, within a time budget of half an interval.
+        first, within a time budget (`budget_end`, time.monotonic(); default half an interval).
 
         What does not fit (a slow or hanging xl) is deferred: those domains keep the cap in
         force and are reconsidered next interval, ahead of the others, so that each write lands
@@ -398,9 +434,12 @@ class CapWriter:
         Dom0 where one xl write took 3-5 s). After a timeout the rest of this interval's writes
         are deferred too, so a hanging tool cannot stall the loop. Returns success.
         """
-        waited, self._deferred = self._deferred, {}
+        waited: dict[DomainRef, int] = {}
+        if defer:  # raise_now's writes leave the control step's deferrals as they are
+            waited, self._deferred = self._deferred, {}
         pending.sort(key=lambda item: (-waited.get(item[1].ref, 0), item[0] <= 0, -abs(item[0])))
-        budget_end = time.monotonic() + WRITE_BUDGET * config.interval
+        if budget_end is None:
+            budget_end = time.monotonic() + WRITE_BUDGET * config.interval
         ok = True
         if not config.dry_run:
             known = self._known_first(pending)
@@ -414,8 +453,9 @@ class CapWriter:
                     self._inflight.add(info.ref)
             if closing or self.stop.is_set() or time.monotonic() > budget_end:
                 deferred = len(pending) - done
-                for _, later, _ in pending[done:]:
-                    self._deferred[later.ref] = waited.get(later.ref, 0) + 1
+                if defer:
+                    for _, later, _ in pending[done:]:
+                        self._deferred[later.ref] = waited.get(later.ref, 0) + 1
                 self.metrics.cap_writes.labels("deferred").inc(deferred)
                 self.errors.rate_limited(
                     "set_cap",

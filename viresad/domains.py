@@ -14,8 +14,8 @@ from __future__ import annotations
 
 import logging
 import math
-from collections.abc import Collection, Sequence
-from dataclasses import dataclass
+from collections.abc import Collection, Mapping, Sequence
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -62,6 +62,7 @@ class Observed:
     samples: int
     forgotten: tuple[DomainInfo, ...]
     rejected: tuple[Rejected, ...] = ()
+    newest_pct: Mapping[DomainRef, float] = field(default_factory=dict)  # per domain sampled
 
 
 @dataclass(frozen=True, eq=False)
@@ -117,6 +118,7 @@ class DomainTracker:
         self.host_cpus = poll.host_cpus
         n = 0
         rejected: list[Rejected] = []
+        newest: dict[DomainRef, float] = {}
         for frame in poll.frames:
             for ref, usage in frame.usage_pct:
                 if self._is_current(ref):
@@ -128,13 +130,14 @@ class DomainTracker:
                     self._sq[ref.name] = self._sq.get(ref.name, 0.0) + usage * usage
                     self._max[ref.name] = max(self._max.get(ref.name, usage), usage)
                     self._count[ref.name] = self._count.get(ref.name, 0) + 1
+                    newest[ref] = usage
                     n += 1
             for ref, rt in frame.response_time_s:
                 if self._is_current(ref) and math.isfinite(rt):
                     self._rt_sum[ref.name] = self._rt_sum.get(ref.name, 0.0) + rt
                     self._rt_count[ref.name] = self._rt_count.get(ref.name, 0) + 1
         self._throttling.update((r, t) for r, t in poll.throttling if self._is_current(r))
-        return Observed(n, forgotten, tuple(rejected))
+        return Observed(n, forgotten, tuple(rejected), newest)
 
     def _is_current(self, ref: DomainRef) -> bool:
         info = self._identity.get(ref.name)

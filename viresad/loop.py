@@ -12,9 +12,9 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 
-from viresad.backends.base import Backend, BackendError, DomainInfo
+from viresad.backends.base import Backend, BackendError, DomainInfo, DomainRef
 from viresad.caps import CapWriter, ExitResult
 from viresad.clock import Clock, sample_deadlines
 from viresad.config import Config, apply_reload
@@ -28,9 +28,12 @@ from viresad.metrics import (
     describe_interval,
     domain_statuses,
 )
+from viresad.reflex import Reflex
 from viresad.state import StateStore
 
 log = logging.getLogger(__name__)
+
+REFLEX_BUDGET = 0.5  # of a sample period: the longest the reflex's writes after a poll may take
 
 
 def _filter_bank(config: Config) -> DomainBank:
@@ -57,6 +60,7 @@ class ControlLoop:
         self._errors = ErrorLog(metrics)
         self._domains = DomainTracker(config.exclude)
         self._caps = CapWriter(backend, metrics, self._errors, state)
+        self._reflex = Reflex()  # the guard's raises within the interval (reflex.py)
         self._status: dict[str, DomainStatus] = {}  # last known values per controlled domain
         self._started = False
         metrics.interval.set(config.interval)  # a restart-only key: set once
@@ -112,12 +116,41 @@ class ControlLoop:
                     f"{bad.ref.name}: usage sample {bad.usage_pct!r} % dropped ({bad.reason})",
                 )
         self.metrics.subsystem("poll", ok, time.perf_counter() - t0)
+        if poll is not None and observed.newest_pct:
+            self._raise_pinned(observed.newest_pct)
+
+    def _raise_pinned(self, newest_pct: Mapping[DomainRef, float]) -> None:
+        """The guard's reflex after a poll: caps of domains pinned at them rise now."""
+        written: set[DomainRef] | None = None
+
+        def cap_written(ref: DomainRef) -> int:  # the state file is read once, when needed
+            nonlocal written
+            if written is None:
+                written = self._caps.written
+            return self._caps.cap_pct(ref) if ref in written else 0
+
+        raises = self._reflex.raises(
+            newest_pct,
+            cap_written,
+            self.config.effective_params,
+            lambda name: getattr(self._status.get(name), "pinned_ratio", None),
+        )
+        if raises:
+            names = [r.ref.name for r in raises]
+            self._caps.raise_now(
+                self.config,
+                [self._domains.info(n) for n in names],
+                [r.allocation_pct for r in raises],
+                [self.config.effective_params(n) for n in names],
+                REFLEX_BUDGET * self.config.sample_period,
+            )
 
     def _forget(self, infos: Sequence[DomainInfo]) -> None:
         for info in infos:
             self._bank.remove(info.ref.name)
             self._status.pop(info.ref.name, None)
             self._caps.forget(info.ref)
+            self._reflex.forget(info.ref)
 
     def control_step(self) -> Snapshot:
         """End the interval: step the filters, write the caps, publish and log the status."""

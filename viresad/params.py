@@ -194,6 +194,14 @@ class FilterParams:
     guard_growth: float = setting(
         1.5, "guard: a probe's next cap >= growth x the cap in force", minimum=1.05, maximum=10.0
     )
+    guard_reflex_polls: int = setting(
+        0,
+        "guard: 1-s polls running at the cap after which the cap rises by guard_growth at "
+        "once, within the interval (0, the default: only at the interval's end; reflex.py)",
+        unit="polls",
+        minimum=0,
+        maximum=60,
+    )
 
     @property
     def predicting(self) -> str:
