@@ -117,7 +117,12 @@ class ControlLoop:
                 )
         self.metrics.subsystem("poll", ok, time.perf_counter() - t0)
         if poll is not None and observed.newest_pct:
-            self._raise_pinned(observed.newest_pct)
+            try:
+                self._raise_pinned(observed.newest_pct)
+            except Exception as exc:  # an extra: a fault in it must not cost the samples taken
+                self.metrics.backend_errors.labels("loop", "internal").inc()
+                if self._errors.rate_limited("reflex", "internal", f"reflex: {exc!r}"):
+                    log.exception("internal error in the reflex (the interval goes on)")
 
     def _raise_pinned(self, newest_pct: Mapping[DomainRef, float]) -> None:
         """The guard's reflex after a poll: caps of domains pinned at them rise now."""

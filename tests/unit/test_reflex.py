@@ -189,3 +189,13 @@ def test_where_a_pinned_domain_reads_below_its_cap_the_reflex_stays_out():
 def test_the_guard_off_writes_nothing_within_the_interval():
     _, writes = run(1.0, replace(GUARDED, filter="kalman", guard="off"), step(), 40)
     assert writes == []
+
+
+def test_a_fault_in_the_reflex_costs_no_sample_and_no_interval(monkeypatch):
+    def broken(self, *args):
+        raise RuntimeError("boom")
+
+    monkeypatch.setattr(Reflex, "raises", broken)
+    caps, writes = run(1.0, GUARDED, step(), 40)
+    assert writes == []  # nothing raised within the intervals
+    assert caps[-25:].min() >= 0.9 * 80  # the intervals went on: the guard served the step
