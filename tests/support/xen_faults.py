@@ -8,6 +8,7 @@ then checked against the invariants (support.xen_host.check_calls).
 
 from __future__ import annotations
 
+import math
 import os
 import re
 import signal
@@ -114,6 +115,17 @@ def _cap_right(cap: int | None, want: int) -> bool:
     return cap is not None and abs(cap - want) < MIN_CAP_CHANGE
 
 
+def _errors_counted(d: DaemonProcess) -> float:
+    """Every viresad_backend_errors_total series added up (0 before the first error; NaN,
+    which compares false, while /metrics does not answer)."""
+    try:
+        text = d.metrics()
+    except OSError:
+        return math.nan
+    series = re.findall(r"^viresad_backend_errors_total\{[^}]*\} (\S+)$", text, re.M)
+    return sum(float(v) for v in series)
+
+
 def _web_cap_in_force(d: DaemonProcess) -> int | None:
     m = re.search(r'viresad_domain_cap_cpus\{domain="web 1"\} ([\d.]+)', d.metrics())
     return None if m is None else round(float(m.group(1)) * 100)
@@ -132,6 +144,7 @@ def run_faults(tmp: Path, fault_s: float = 4.0, recover_timeout_s: float = 20.0)
         for i, (label, faults) in enumerate(CASES):
             level = levels[i % len(levels)]
             want = to_cap(level / 0.8, A_MIN, A_MAX)  # c: 0.8
+            errors_before = _errors_counted(d)
             web["demand_pct"] = level
             added = [dict(dom) for dom in faults.get("__domains__", [])]
             state["domains"] += added
@@ -143,6 +156,8 @@ def run_faults(tmp: Path, fault_s: float = 4.0, recover_timeout_s: float = 20.0)
                 state["faults"] = faults
             host.write()
             time.sleep(fault_s)
+            if "faults" in state:  # a loaded machine may take longer to meet the fault once
+                wait_until(lambda before=errors_before: _errors_counted(d) > before, 2 * fault_s)
             alive = d.proc.poll() is None
             state.pop("faults", None)
             state["domains"] = [dom for dom in state["domains"] if dom not in added]
