@@ -28,7 +28,7 @@ from viresad.metrics import (
     describe_interval,
     domain_statuses,
 )
-from viresad.reflex import Reflex
+from viresad.reflex import Reflex, in_use
 from viresad.state import StateStore
 
 log = logging.getLogger(__name__)
@@ -61,6 +61,7 @@ class ControlLoop:
         self._domains = DomainTracker(config.exclude)
         self._caps = CapWriter(backend, metrics, self._errors, state)
         self._reflex = Reflex()  # the guard's raises within the interval (reflex.py)
+        self._reflex_on = in_use(config)  # off by default: nothing per poll
         self._status: dict[str, DomainStatus] = {}  # last known values per controlled domain
         self._started = False
         metrics.interval.set(config.interval)  # a restart-only key: set once
@@ -85,6 +86,7 @@ class ControlLoop:
         for key in kept:
             log.warning("reload: %s changed; restart viresad to apply it", key)
         self._bank = self._make_estimator(self.config)
+        self._reflex_on = in_use(self.config)
         if leaving_dry_run:  # the dry run's would-be caps were never written: read the real
             self._caps.reread()
         self._forget(self._domains.set_exclude(self.config.exclude))
@@ -116,7 +118,7 @@ class ControlLoop:
                     f"{bad.ref.name}: usage sample {bad.usage_pct!r} % dropped ({bad.reason})",
                 )
         self.metrics.subsystem("poll", ok, time.perf_counter() - t0)
-        if poll is not None and observed.newest_pct:
+        if self._reflex_on and poll is not None and observed.newest_pct:
             try:
                 self._raise_pinned(observed.newest_pct)
             except Exception as exc:  # an extra: a fault in it must not cost the samples taken

@@ -23,9 +23,20 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 
 from viresad.backends.base import DomainRef
+from viresad.config import Config
 from viresad.params import FilterParams
 
 MIN_LEVEL = 0.9  # of the cap: a pinned reading below it is not told apart from a steady one
+
+
+def enabled(p: FilterParams) -> bool:
+    return p.guard == "probe" and p.guard_reflex_polls > 0
+
+
+def in_use(config: Config) -> bool:
+    """Whether any domain's parameters turn the reflex on: the loop skips it otherwise."""
+    params = (config.controller, *config.domains.values(), *(g.params for g in config.groups))
+    return any(enabled(p) for p in params)
 
 
 @dataclass(frozen=True)
@@ -57,7 +68,7 @@ class Reflex:
         out = []
         for ref, usage in newest_pct.items():
             p = params_for(ref.name)
-            if p.guard != "probe" or not p.guard_reflex_polls:  # the usual case: off
+            if not enabled(p):
                 self._at_cap.pop(ref, None)
                 continue
             cap = cap_pct(ref)

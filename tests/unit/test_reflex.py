@@ -13,7 +13,7 @@ from viresad.config import Config
 from viresad.loop import ControlLoop
 from viresad.metrics import ErrorLog, Metrics
 from viresad.params import FILTERS, FilterParams
-from viresad.reflex import MIN_LEVEL, Reflex
+from viresad.reflex import MIN_LEVEL, Reflex, in_use
 
 REF = DomainRef("g", 3)
 GUARDED = FilterParams(guard_reflex_polls=1)  # guard: probe (the default)
@@ -154,6 +154,13 @@ def step(pct: float = 80.0) -> DemandConfig:
 def test_off_by_default():
     assert FilterParams().guard_reflex_polls == 0
     assert raises(Reflex(), 50.0, 50, FilterParams()) == []
+    assert not in_use(Config())
+
+
+def test_in_use_where_any_domain_turns_it_on():
+    assert in_use(Config(domains={"web": GUARDED}))
+    assert in_use(Config(controller=GUARDED))
+    assert not in_use(Config(controller=replace(GUARDED, guard="off")))
 
 
 @pytest.mark.parametrize("filter_name", FILTERS)

@@ -18,9 +18,9 @@ from viresad.filters.adaptive import (
     HINF_V_SHARE,
     MAD_TO_SIGMA,
     MIN_ERRORS,
-    MIN_MAD_PCT,
     MIN_SPREAD_PCT,
     SPREAD_RATE,
+    mad_floor,
 )
 from viresad.params import ADAPTIVE, FilterParams
 
@@ -52,7 +52,7 @@ class ScalarFilter:
         self.e: list[float] = []  # adaptive: e(k) = y(k) - x(k|k-1), newest first
         self.debt = 0.0  # adaptive: D(k)
         self.z_center = 0.0  # adaptive: m(k), the tracked median of z
-        self.mad_floor = max(math.sqrt(2 * params.v) / MAD_TO_SIGMA, MIN_MAD_PCT)
+        self.mad_floor = float(mad_floor(params.v))
         self.mad = self.mad_floor  # adaptive: MAD(k), the tracked MAD of z
         self.c = params.c
         self.saturated = False
