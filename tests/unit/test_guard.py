@@ -195,12 +195,31 @@ def test_probe_raises_the_cap_geometrically_and_learns_the_ratio():
     assert r.allocation[0] >= 1.5 * 50.0
     r = step(bank, s, 52.5, 75.0)  # usage followed the cap up: it was pinned at 0.7
     assert r.saturated[0]
-    assert r.pinned_ratio[0] == pytest.approx(0.7)
+    assert np.isnan(r.pinned_ratio[0])  # one follow is not yet a fact (gd.CONFIRM)
     assert r.probing[0] and r.allocation[0] == 100.0  # still pinned: on, up to a_max
+    r = step(bank, s, 70.0, 100.0)  # followed again, at 0.7 again: r is confirmed
+    assert r.pinned_ratio[0] == pytest.approx(0.7)
+    assert not r.probing[0] and r.allocation[0] == 100.0  # at a_max: no room to probe
     r = step(bank, s, 60.0, 100.0, std=3.0)  # not pinned any more: handed back
     assert not r.probing[0]
     assert r.prediction[0] >= 60.0  # the censored update: demand >= what was seen
     assert r.allocation[0] == pytest.approx(100.0)  # 60 / (0.7 - 2 x 0.05) = a_max
+
+
+def test_a_demand_rise_that_meets_a_floor_probe_teaches_no_ratio():
+    """A steady domain at a_min reads 0.65 of it: probed as a suspicion. A client step in the
+    probe's interval follows it once; that is not a pin, so its caps go back to x / c."""
+    bank, s = bank_of(FilterParams(filter="last", guard="probe"))
+    r = step(bank, s, 13.0, 20.0, std=1.0)  # at the floor, reading 0.65: a suspicion
+    assert r.probing[0] and r.allocation[0] == pytest.approx(30.0)
+    r = step(bank, s, 22.5, 30.0, std=1.0)  # demand rose on its own: looks followed
+    assert r.probing[0]  # still reads like a pin (0.75): probed again
+    r = step(bank, s, 21.0, r.allocation[0], std=1.0)  # did not follow: the demand is 21
+    assert not r.probing[0]
+    for _ in range(10):
+        r = step(bank, s, 21.0, r.allocation[0], std=1.0)
+        assert np.isnan(r.pinned_ratio[0])
+        assert r.allocation[0] == pytest.approx(21.0 / 0.8, abs=1.0)  # not 21 / (0.65 - 0.1)
 
 
 def test_a_failed_probe_backs_off_and_each_failure_doubles_the_wait():
@@ -235,8 +254,12 @@ def test_the_host_prior_serves_domains_that_never_probed():
     std = np.array([0.0, 0.0, 3.0])
     for _ in range(2):  # flat twice running: the first two may be pinned
         bank.step(slots, y, caps, usage_std=std)
-    r = bank.step(slots, np.array([52.0, 52.0, 30.0]), np.array([75.0, 75.0, 60.0]), usage_std=std)
-    assert r.pinned_ratio[:2] == pytest.approx([0.7, 0.7])
+    r = bank.step(slots, np.array([52.5, 52.5, 30.0]), np.array([75.0, 75.0, 60.0]), usage_std=std)
+    assert np.isnan(r.pinned_ratio).all()  # followed once: not yet a fact (gd.CONFIRM)
+    r = bank.step(
+        slots, np.array([70.0, 70.0, 30.0]), np.array([100.0, 100.0, 60.0]), usage_std=std
+    )
+    assert r.pinned_ratio[:2] == pytest.approx([0.7, 0.7])  # followed again
     assert bank.guard.host_ratio() == pytest.approx(0.7)
     # the third domain learnt nothing itself, yet it is kept apart by the host's r
     assert r.allocation[2] == pytest.approx(r.prediction[2] / (0.7 - 0.1))  # not x / 0.8
@@ -274,7 +297,8 @@ def test_rows_are_independent_and_a_removed_slot_starts_clean():
     for _ in range(2):
         y, caps, std = np.array([35.0, 10.0]), np.array([50.0, 40.0]), np.array([0, 3.0])
         bank.step(slots, y, caps, usage_std=std)
-    r = bank.step(slots, np.array([52.0, 10.0]), np.array([75.0, 40.0]))
+    bank.step(slots, np.array([52.5, 10.0]), np.array([75.0, 40.0]))
+    r = bank.step(slots, np.array([70.0, 10.0]), np.array([100.0, 40.0]))  # followed twice
     assert r.pinned_ratio[0] == pytest.approx(0.7) and np.isnan(r.pinned_ratio[1])
     bank.remove(a)
     c = bank.add(FilterParams(guard="probe"))
@@ -291,7 +315,8 @@ def test_mimo_group_members_are_guarded_each():
         r = bank.step(names, usage, np.array([50.0, 40.0]), usage_std=np.array([0.0, 3.0]))
     assert list(r.probing) == [True, False]
     assert r.allocation[0] >= 75.0
-    r = bank.step(names, np.array([52.0, 10.0]), np.array([75.0, 40.0]))
+    bank.step(names, np.array([52.5, 10.0]), np.array([75.0, 40.0]))
+    r = bank.step(names, np.array([70.0, 10.0]), np.array([100.0, 40.0]))  # followed twice
     assert r.pinned_ratio[0] == pytest.approx(0.7)
 
 

@@ -66,6 +66,12 @@ MIN_RISE = 1.02  # a probe whose cap rose less than 2 % (at a bound) tells nothi
 BACKOFF_MIN = 4  # intervals without a probe after a failed one; doubles each time
 BACKOFF_MAX = 64  # 5.3 minutes at 5 s
 LEARN_WEIGHT = 0.5  # weight of a new pinned reading in r's running mean
+# Followed probes before a domain's r is used (step 1's threshold, step 5, the host's median).
+# At a_min a steady domain reads 0.6-0.7 of the floor; a probe of it that meets a demand rise
+# (a client step) is followed and would teach r = 0.65-0.7, holding the domain's caps at
+# x / (r - 2 margin), +30 %, for good (the simulated host's db tier, 2 runs in 5). A pin is
+# followed again at the next probe, or at the next floor probe; a coincidence seldom is.
+CONFIRM = 2
 HOST_EVERY = 12  # intervals between recomputations of the host's r (1 min at 5 s)
 # Step 1's tracking test: over HISTORY intervals (HISTORY - 1 moves of the cap) the cap moved
 # the same way by >= TRACK_MOVE in all, usage / cap within a band of TRACK_BAND. In the trap
@@ -105,6 +111,7 @@ class Guard:
 
     def __init__(self, capacity: int) -> None:
         self.ratio = np.full(capacity, np.nan)  # learned pinned reading r, NaN = unknown
+        self.follows = np.zeros(capacity, dtype=np.int64)  # probes that taught r (CONFIRM)
         self.probe_cap = np.full(capacity, np.nan)  # cap when the probe in flight started
         self.probe_usage = np.full(capacity, np.nan)  # usage then
         self.backoff_until = np.zeros(capacity, dtype=np.int64)  # first interval to probe
@@ -123,6 +130,7 @@ class Guard:
         n = len(self.ratio)
         for name, fill in (
             ("ratio", np.nan),
+            ("follows", 0),
             ("probe_cap", np.nan),
             ("probe_usage", np.nan),
             ("backoff_until", 0),
@@ -150,14 +158,19 @@ class Guard:
         """A removed domain: nothing of it stays."""
         self.reset(rows)
         self.ratio[rows] = np.nan
+        self.follows[rows] = 0
         self._host_stale = True
 
+    def confirmed(self, rows: int | slice | np.ndarray) -> np.ndarray:
+        """The domains' r where CONFIRM probes taught it, else NaN."""
+        return np.where(self.follows[rows] >= CONFIRM, self.ratio[rows], np.nan)
+
     def host_ratio(self) -> float:
-        """The median of the learned r's, recomputed at most every HOST_EVERY intervals once
+        """The median of the confirmed r's, recomputed at most every HOST_EVERY intervals once
         known (a host fact that moves slowly; the median of 10,000 r's costs ~2 ms)."""
         due = not np.isfinite(self._host_ratio) or self.interval - self._host_at >= HOST_EVERY
         if self._host_stale and due:
-            learned = self.ratio[np.isfinite(self.ratio)]
+            learned = self.ratio[(self.follows >= CONFIRM) & np.isfinite(self.ratio)]
             self._host_ratio = float(np.median(learned)) if len(learned) else np.nan
             self._host_stale = False
             self._host_at = self.interval
@@ -238,6 +251,7 @@ class Guard:
                     np.isfinite(old), (1 - LEARN_WEIGHT) * old + LEARN_WEIGHT * seen, seen
                 )
                 self.ratio[rows] = np.where(followed, mixed, old)
+                self.follows[rows] += followed
                 self._host_stale = True
                 self.backoff_len[rows] = np.where(followed, BACKOFF_MIN, self.backoff_len[rows])
             if failed.any():
@@ -252,7 +266,7 @@ class Guard:
             self.probe_usage[rows] = np.where(in_flight, np.nan, probe_usage)
 
         # 1. pinned, on evidence only (the module's docstring)
-        ratio = self.ratio[rows]
+        ratio = self.confirmed(rows)
         host = self.host_ratio()
         if np.isfinite(host):
             ratio = np.where(np.isfinite(ratio), ratio, host)
