@@ -38,7 +38,7 @@ controller:
   saturation_margin: 0.1      # adaptive: usage >= (1 - margin) x cap counts as saturated
   throttle_threshold: 0.5     # adaptive, cgroup backend: throttled share of CFS periods => saturated
   saturation_growth: 1.5      # adaptive: a saturated domain's next cap >= growth x cap in force
-  max_drop: 0.5               # adaptive: a cap falls by at most this share of itself per interval
+  max_drop: 0.5               # adaptive: a cap falls by at most this share of itself per interval (once 5 errors exist: the first caps fall to the predictor's x / c at once)
   equations: printed          # the filters' equations as printed in the paper, or as in the authors' code
   process_noise: window       # W(k) from the last `window` usage differences, or fixed: W = w0 at every interval
   guard: probe                # probe: raise the cap of a domain pinned at it until usage stops following; off: the paper's filters exactly

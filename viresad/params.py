@@ -151,7 +151,10 @@ class FilterParams:
         maximum=10.0,
     )
     max_drop: float = setting(
-        0.5, "adaptive: a cap falls by at most this share of itself per interval", **_SHARE
+        0.5,
+        "adaptive: a cap falls by at most this share of itself per interval (once 5 errors "
+        "exist: the first caps fall to the predictor's x / c at once)",
+        **_SHARE,
     )
     equations: str = setting(
         "printed",

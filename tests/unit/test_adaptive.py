@@ -185,6 +185,20 @@ def test_caps_fall_by_at_most_max_drop_per_interval():
     assert allocs[-1] == ADAPTIVE.a_min  # it does get there
 
 
+def test_the_first_caps_fall_to_the_paper_allocation_at_once():
+    """Before MIN_ERRORS errors the cap in force is none of adaptive's choosing (a_max, or
+    what the host had): the first allocations are its predictor's x / c, as the paper's."""
+    bank, slot = one(ADAPTIVE)
+    paper, paper_slot = one(replace(ADAPTIVE, filter="kalman"))
+    cap = paper_cap = ADAPTIVE.a_max
+    for k in range(1, ad.MIN_ERRORS):
+        r = bank.step(slot, np.array([12.0]), np.array([cap]))
+        p = paper.step(paper_slot, np.array([12.0]), np.array([paper_cap]))
+        assert r.allocation[0] == pytest.approx(p.allocation[0]), k  # not 100 -> 50 -> 25
+        cap, paper_cap = r.allocation[0], p.allocation[0]
+    assert cap == ADAPTIVE.a_min
+
+
 def test_paper_filters_are_unchanged_by_the_adaptive_inputs():
     """cap and throttled are adaptive's (and the guard's) inputs only: kalman with guard off
     gives the same either way."""

@@ -35,7 +35,9 @@ interval k, per domain (aligned arrays, percent of one pCPU):
                 (stoch4) as c(k+1) = x(k+1|k) / that (the configured c until MIN_ERRORS
                 e's exist); then raise quickly (a saturated domain gets at least
                 saturation_growth x cap(k)) and lower slowly (at least (1 - max_drop) x
-                cap(k)); finally [a_min, a_max].
+                cap(k), once MIN_ERRORS e's exist: before, the cap in force is no choice
+                of the controller's, a_max or what the host had, and the first
+                allocations fall to the paper's x / c at once); finally [a_min, a_max].
 """
 
 from __future__ import annotations
@@ -168,12 +170,14 @@ def shape_allocation(
     is_saturated: np.ndarray,
     growth: np.ndarray,
     max_drop: np.ndarray,
+    settled: np.ndarray,
     a_min: np.ndarray,
     a_max: np.ndarray,
 ) -> np.ndarray:
-    """Step 5 after eq. (stoch4): raise quickly when saturated, lower slowly, then bound."""
+    """Step 5 after eq. (stoch4): raise quickly when saturated, lower slowly where
+    `settled` (MIN_ERRORS errors exist), then bound."""
     alloc = np.where(is_saturated, np.maximum(base, growth * cap), base)
-    alloc = np.maximum(alloc, (1.0 - max_drop) * cap)
+    alloc = np.where(settled, np.maximum(alloc, (1.0 - max_drop) * cap), alloc)
     return np.minimum(np.maximum(alloc, a_min), a_max)
 
 
@@ -331,7 +335,8 @@ class Steps:
         """Step 5 on eq. (stoch4)'s allocation."""
         p = self.par
         growth, max_drop = p["saturation_growth"], p["max_drop"]
+        settled = self.e_hist.count(self.rows) >= MIN_ERRORS
         shaped = shape_allocation(
-            alloc, self.cap, self.saturated, growth, max_drop, p["a_min"], p["a_max"]
+            alloc, self.cap, self.saturated, growth, max_drop, settled, p["a_min"], p["a_max"]
         )
         return np.where(self.adaptive, shaped, alloc)

@@ -44,6 +44,13 @@ class History:
         col[col == self.width] = 0
         self.next_col[idx] = col
 
+    def count(self, rows: slice | np.ndarray) -> np.ndarray:
+        """How many values each row holds (at most width): a row that has not wrapped, as
+        many as its next column says."""
+        if self.width == 0:
+            return np.zeros(len(self.next_col[rows]), dtype=np.int64)
+        return np.where(np.isnan(self.values[rows, -1]), self.next_col[rows], self.width)
+
     def window(self, rows: slice | np.ndarray, n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Each row's newest n values (at most width), NaN elsewhere, and how many there are:
         a view of the ring where every row keeps it all."""
@@ -51,8 +58,7 @@ class History:
         width = self.width
         if width == 0:
             return values, np.zeros(len(values), dtype=np.int64)
-        # a row that has not wrapped holds as many values as its next column says
-        filled = np.where(np.isnan(values[:, -1]), self.next_col[rows], width)
+        filled = self.count(rows)
         short = np.flatnonzero(n < width)
         if len(short):  # a host mixing windows: mask what is older than each row's window
             newest = (self.next_col[rows][short] - 1) % width

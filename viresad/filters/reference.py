@@ -146,7 +146,9 @@ class ScalarFilter:
         if adaptive:  # adaptive step 5: raise quickly, lower slowly
             if sat:
                 a = max(a, p.saturation_growth * cap)
-            a = min(max(a, (1 - p.max_drop) * cap, p.a_min), p.a_max)
+            if len(self.e) >= MIN_ERRORS:  # the slow fall from a cap it chose
+                a = max(a, (1 - p.max_drop) * cap)
+            a = min(max(a, p.a_min), p.a_max)
         self.allocation, self.c, self.saturated = a, c, sat
         self.y_prev = y
         return self.x_prior, a
