@@ -2,6 +2,7 @@
 
 import csv
 import json
+from dataclasses import replace
 
 import pytest
 
@@ -51,6 +52,19 @@ def test_rows_follow_the_paper_definitions():
     # WL2 asks more than the web tier serves in its steps: some of them are at the cap
     saturated = [r["saturated"] for r in rows]
     assert set(saturated) <= {0.0, 1.0} and any(saturated[10:25]) and any(saturated[30:45])
+
+
+def test_the_allocation_is_the_cap_in_force_second_by_second():
+    """The guard's reflex raises a cap within an interval: the row's allocation is the mean
+    cap in force over its seconds, not the one written at its start."""
+    reflex = FilterParams(filter="kalman", guard="probe", guard_reflex_polls=1)
+    rows, _ = run_controller("kalman", "wl1", 1, reflex)
+    above = [r for r in rows if r["web_usage_pct"] > r["web_allocation_pct"] + 1e-9]
+    assert not above  # the usage never passes the cap that was in force
+    rows_off, _ = run_controller("kalman", "wl1", 1, replace(reflex, guard_reflex_polls=0))
+    caps = [r["web_allocation_pct"] for r in rows_off]
+    assert all(c == int(c) for c in caps)  # without the reflex: the written whole percent
+    assert any(c != int(c) for c in (r["web_allocation_pct"] for r in rows))  # raised within
 
 
 def row(mrt_s, done, web=50.0):

@@ -157,6 +157,10 @@ def run_controller(
             "clients": float(np.mean([s.clients for s in secs])),
         }
         row.update(tiers)
+        # the cap in force is the plant's, second by second: the guard's reflex raises a cap
+        # within an interval, after the one written at its start
+        for i, tier in enumerate(plant.tiers):
+            row[f"{tier.name}_allocation_pct"] = float(np.mean([s.cap_pct[i] for s in secs]))
         row["mrt_s"] = sum(s.completed * s.rt_s for s in secs) / done if done else float("nan")
         row["completed_requests"] = done
         row["saturated"] = float(
