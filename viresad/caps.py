@@ -457,11 +457,9 @@ class CapWriter:
                     for _, later, _ in pending[done:]:
                         self._deferred[later.ref] = waited.get(later.ref, 0) + 1
                 self.metrics.cap_writes.labels("deferred").inc(deferred)
+                what = "deferred to the next interval" if defer else "of the reflex dropped"
                 self.errors.rate_limited(
-                    "set_cap",
-                    "deferred",
-                    f"{deferred} cap write(s) deferred to the next interval "
-                    "(time budget exhausted)",
+                    "set_cap", "deferred", f"{deferred} cap write(s) {what} (time budget exhausted)"
                 )
                 with self._lock:
                     self._inflight.discard(info.ref)

@@ -106,6 +106,14 @@ def test_raise_now_keeps_to_the_vcpus_and_leaves_deferrals_alone():
     assert writer._deferred == {DomainRef("other", 4): 2}
 
 
+def test_raise_now_out_of_time_drops_its_writes_and_says_so(caplog):
+    writer, backend = writer_with(50)
+    with caplog.at_level("WARNING"):
+        assert not writer.raise_now(Config(), [INFO], [75.0], [GUARDED], -1.0)  # no time left
+    assert backend.writes == [] and writer._deferred == {}  # dropped, not deferred
+    assert "cap write(s) of the reflex dropped" in caplog.text
+
+
 def test_raise_now_leaves_hands_off_and_dry_run_domains_unwritten():
     writer, backend = writer_with(50)
     writer.hands_off.add(REF.name)
