@@ -222,6 +222,26 @@ def test_a_demand_rise_that_meets_a_floor_probe_teaches_no_ratio():
         assert r.allocation[0] == pytest.approx(21.0 / 0.8, abs=1.0)  # not 21 / (0.65 - 0.1)
 
 
+def test_coincidences_among_failed_floor_probes_teach_no_ratio():
+    """Over a long run a floor domain's probes mostly fail; two that met demand rises do not
+    outweigh them (gd.CONFIRM and the failed probes)."""
+    bank, s = bank_of(FilterParams(filter="last", guard="probe"))
+    cap, rises, rise_next = 20.0, 0, None
+    for _ in range(400):
+        usage = 13.0
+        if rise_next is not None:  # the interval after a floor probe started
+            usage, rise_next = rise_next, None
+        r = step(bank, s, usage, cap, std=1.0)
+        if r.probing[0] and cap == 20.0 and bank.guard.fails[s[0]] >= 3 and rises < 2:
+            rises += 1
+            rise_next = 22.5  # a client step meets this probe: it reads as followed
+        cap = r.allocation[0]
+    assert rises == 2 and bank.guard.follows[s[0]] == 2
+    assert bank.guard.fails[s[0]] > 2
+    assert np.isnan(r.pinned_ratio[0])  # not 13 / 20 = 0.65
+    assert cap == pytest.approx(20.0)  # 13 / 0.8 at the floor, not 13 / (0.65 - 0.1)
+
+
 def test_a_failed_probe_backs_off_and_each_failure_doubles_the_wait():
     bank, s = bank_of(FilterParams(filter="last", guard="probe"))
     step(bank, s, 40.0, 50.0)

@@ -36,7 +36,9 @@ trace has no cap that censored it, so the guard leaves replay as it was):
 3. outcome    one interval later: usage followed the cap up (rose by at least
               guard_margin x the old cap, and with a log-log slope >= FOLLOW_SLOPE on the
               cap's rise) -> it was pinned: r learns y / cap of the pinned interval
-              (a running mean), and a domain still pinned probes again; usage did not
+              (a running mean, used once CONFIRM probes taught it and no more of the
+              domain's probes failed: a demand rise that happens to meet a probe reads
+              like a pin), and a domain still pinned probes again; usage did not
               follow -> it was not pinned: no probe for BACKOFF_MIN intervals, doubling
               at each failed probe up to BACKOFF_MAX; only usage at the cap or throttling
               cut a back-off short (the weaker evidence waits: a steady domain never drifts
@@ -66,11 +68,13 @@ MIN_RISE = 1.02  # a probe whose cap rose less than 2 % (at a bound) tells nothi
 BACKOFF_MIN = 4  # intervals without a probe after a failed one; doubles each time
 BACKOFF_MAX = 64  # 5.3 minutes at 5 s
 LEARN_WEIGHT = 0.5  # weight of a new pinned reading in r's running mean
-# Followed probes before a domain's r is used (step 1's threshold, step 5, the host's median).
-# At a_min a steady domain reads 0.6-0.7 of the floor; a probe of it that meets a demand rise
-# (a client step) is followed and would teach r = 0.65-0.7, holding the domain's caps at
+# A domain's r is used (step 1's threshold, step 5, the host's median) once CONFIRM probes
+# taught it and no more of its probes failed than were followed. At a_min a steady domain
+# reads 0.6-0.7 of the floor and is probed now and then, failing; a probe that meets a
+# demand rise (a client step) is followed and would teach r = 0.65-0.7, holding the caps at
 # x / (r - 2 margin), +30 %, for good (the simulated host's db tier, 2 runs in 5). A pin is
-# followed again at the next probe, or at the next floor probe; a coincidence seldom is.
+# followed again at the next probe, or at the next floor probe; a coincidence seldom is,
+# and among that domain's many failed probes it never outweighs them.
 CONFIRM = 2
 HOST_EVERY = 12  # intervals between recomputations of the host's r (1 min at 5 s)
 # Step 1's tracking test: over HISTORY intervals (HISTORY - 1 moves of the cap) the cap moved
@@ -112,6 +116,7 @@ class Guard:
     def __init__(self, capacity: int) -> None:
         self.ratio = np.full(capacity, np.nan)  # learned pinned reading r, NaN = unknown
         self.follows = np.zeros(capacity, dtype=np.int64)  # probes that taught r (CONFIRM)
+        self.fails = np.zeros(capacity, dtype=np.int64)  # probes that usage did not follow
         self.probe_cap = np.full(capacity, np.nan)  # cap when the probe in flight started
         self.probe_usage = np.full(capacity, np.nan)  # usage then
         self.backoff_until = np.zeros(capacity, dtype=np.int64)  # first interval to probe
@@ -131,6 +136,7 @@ class Guard:
         for name, fill in (
             ("ratio", np.nan),
             ("follows", 0),
+            ("fails", 0),
             ("probe_cap", np.nan),
             ("probe_usage", np.nan),
             ("backoff_until", 0),
@@ -159,18 +165,23 @@ class Guard:
         self.reset(rows)
         self.ratio[rows] = np.nan
         self.follows[rows] = 0
+        self.fails[rows] = 0
         self._host_stale = True
 
     def confirmed(self, rows: int | slice | np.ndarray) -> np.ndarray:
-        """The domains' r where CONFIRM probes taught it, else NaN."""
-        return np.where(self.follows[rows] >= CONFIRM, self.ratio[rows], np.nan)
+        """The domains' r where CONFIRM probes taught it and no more failed, else NaN."""
+        return np.where(self._trusted(rows), self.ratio[rows], np.nan)
+
+    def _trusted(self, rows: int | slice | np.ndarray) -> np.ndarray:
+        follows = self.follows[rows]
+        return (follows >= CONFIRM) & (follows >= self.fails[rows])
 
     def host_ratio(self) -> float:
         """The median of the confirmed r's, recomputed at most every HOST_EVERY intervals once
         known (a host fact that moves slowly; the median of 10,000 r's costs ~2 ms)."""
         due = not np.isfinite(self._host_ratio) or self.interval - self._host_at >= HOST_EVERY
         if self._host_stale and due:
-            learned = self.ratio[(self.follows >= CONFIRM) & np.isfinite(self.ratio)]
+            learned = self.ratio[self._trusted(slice(None)) & np.isfinite(self.ratio)]
             self._host_ratio = float(np.median(learned)) if len(learned) else np.nan
             self._host_stale = False
             self._host_at = self.interval
@@ -255,6 +266,8 @@ class Guard:
                 self._host_stale = True
                 self.backoff_len[rows] = np.where(followed, BACKOFF_MIN, self.backoff_len[rows])
             if failed.any():
+                self.fails[rows] += failed
+                self._host_stale = True
                 length = self.backoff_len[rows]
                 self.backoff_until[rows] = np.where(
                     failed, self.interval + length, self.backoff_until[rows]
