@@ -165,7 +165,7 @@ def run_controller(
         row["completed_requests"] = done
         row["saturated"] = float(
             any(
-                tiers[f"{n}_usage_pct"] >= SATURATED_SHARE * tiers[f"{n}_allocation_pct"]
+                row[f"{n}_usage_pct"] >= SATURATED_SHARE * row[f"{n}_allocation_pct"]
                 for n in TIERS
             )
         )
