@@ -1,7 +1,7 @@
 """Closed loop on the simulated host: SLO obedience against allocation, over each knob.
 
     python benchmarks/closed_loop_frontier.py [--seeds 5] [--workloads wl1,wl2] [--jobs 2]
-        [--out DIR]
+        [--point NAME:filter=CONTROLLER,KEY=VALUE,... ...] [--out DIR]
 
 Issue 14's closed-loop goal compares adaptive with the best paper filter at one point each
 (SLO obedience >= at <= allocation on each tier). When one controller allocates more, one
@@ -13,8 +13,11 @@ SLO obedience, the paper's).
 
 Prints, per workload and adaptive point, the best paper filter's SLO obedience at the same
 web allocation (interpolated along each filter's c curve; '-' outside it) and the paper
-points it dominates (web and db allocation <= theirs, SLO obedience >= theirs). With --out,
-writes frontier.csv (one row per run) and frontier-WL.png per workload.
+points it dominates (web and db allocation <= theirs, SLO obedience >= theirs). Each
+--point is one more controller at one setting (FilterParams keys over the paper's
+parameters, as sweep_adaptive.py's --variant; e.g. `reflex:filter=kalman,guard=probe,
+guard_reflex_polls=1`), measured and reported the same way against the paper's curves.
+With --out, writes frontier.csv (one row per run) and frontier-WL.png per workload.
 """
 
 from __future__ import annotations
@@ -27,6 +30,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from sweep_adaptive import parse_variant
 
 from viresad.lab.experiment import run_controller
 from viresad.lab.reproduction import paper_params
@@ -52,15 +56,26 @@ class Run:
     mean_mrt_s: float
 
 
-def one_run(task: tuple[str, str, str, float, int]) -> Run:
-    workload, controller, knob, value, seed = task
-    summary = run_controller(controller, workload, seed, paper_params(**{knob: value}))[1]
+@dataclass(frozen=True)
+class Task:
+    workload: str
+    label: str  # the controller, or a --point's name
+    controller: str
+    overrides: dict  # over the paper's parameters
+    knob: str  # the swept key, or "point"
+    value: float  # its value (NaN for a point)
+    seed: int
+
+
+def one_run(task: Task) -> Run:
+    params = paper_params(**task.overrides)
+    summary = run_controller(task.controller, task.workload, task.seed, params)[1]
     return Run(
-        workload,
-        controller,
-        knob,
-        value,
-        seed,
+        task.workload,
+        task.label,
+        task.knob,
+        task.value,
+        task.seed,
         summary.allocation_pct["web"],
         summary.allocation_pct["db"],
         summary.slo_obedience,
@@ -71,7 +86,7 @@ def one_run(task: tuple[str, str, str, float, int]) -> Run:
 @dataclass(frozen=True)
 class Point:
     controller: str
-    value: float
+    value: float | None  # the knob's value; None for a --point
     web: float
     db: float
     slo: float
@@ -80,10 +95,11 @@ class Point:
 def points(runs: list[Run], workload: str) -> dict[str, list[Point]]:
     """Each controller's curve for one workload: the mean over seeds at each knob value,
     in the order of the web allocation."""
-    by: dict[tuple[str, float], list[Run]] = {}
+    by: dict[tuple[str, float | None], list[Run]] = {}
     for r in runs:
         if r.workload == workload:
-            by.setdefault((r.controller, r.value), []).append(r)
+            value = None if r.knob == "point" else r.value  # a point's NaN, one key
+            by.setdefault((r.controller, value), []).append(r)
     curves: dict[str, list[Point]] = {}
     for (ctl, value), rs in by.items():
         web, db, slo = (
@@ -102,27 +118,39 @@ def slo_at(curve: list[Point], web: float) -> float | None:
     return float(np.interp(web, webs, [p.slo for p in curve]))
 
 
-def report(curves: dict[str, list[Point]], workload: str) -> list[str]:
+def against_paper(curves: dict[str, list[Point]], a: Point, key: str, width: int = 6) -> str:
+    """One point's line: its allocation and SLO, the best paper filter's SLO at its web
+    allocation, and the paper points it dominates."""
+    at = {ctl: slo_at(curves[ctl], a.web) for ctl in PAPER if ctl in curves}
+    known = {ctl: v for ctl, v in at.items() if v is not None}
+    best = max(known.items(), key=lambda kv: kv[1]) if known else None
+    best_text = f"{best[1]:.2f} ({best[0]})" if best else "-"
+    beaten = [
+        f"{p.controller} c={p.value:g}"
+        for ctl in PAPER
+        for p in curves.get(ctl, [])
+        if a.web <= p.web and a.db <= p.db and a.slo >= p.slo
+    ]
+    return (
+        f"  {key:>{width}} {a.web:>6.1f} {a.db:>6.1f} {a.slo:>5.2f}  {best_text:<28}"
+        f"  {', '.join(beaten) or 'none'}"
+    )
+
+
+def report(curves: dict[str, list[Point]], workload: str, labels: list[str] = ()) -> list[str]:
     lines = [f"{workload}: adaptive (target) against the paper's filters (c), mean of seeds"]
-    lines.append(
-        f"  {'target':>6} {'web %':>6} {'db %':>6} {'SLO':>5}  best paper SLO at that web %"
+    header = (
+        f"{'web %':>6} {'db %':>6} {'SLO':>5}  best paper SLO at that web %"
         "      dominates (web and db <=, SLO >=)"
     )
-    for a in curves.get("adaptive", []):
-        at = {ctl: slo_at(curves[ctl], a.web) for ctl in PAPER if ctl in curves}
-        known = {ctl: v for ctl, v in at.items() if v is not None}
-        best = max(known.items(), key=lambda kv: kv[1]) if known else None
-        best_text = f"{best[1]:.2f} ({best[0]})" if best else "-"
-        beaten = [
-            f"{p.controller} c={p.value:g}"
-            for ctl in PAPER
-            for p in curves.get(ctl, [])
-            if a.web <= p.web and a.db <= p.db and a.slo >= p.slo
-        ]
-        lines.append(
-            f"  {a.value:>6g} {a.web:>6.1f} {a.db:>6.1f} {a.slo:>5.2f}  {best_text:<28}"
-            f"  {', '.join(beaten) or 'none'}"
-        )
+    lines.append(f"  {'target':>6} {header}")
+    lines += [against_paper(curves, a, f"{a.value:g}") for a in curves.get("adaptive", [])]
+    width = max((len(label) for label in labels), default=6)
+    if labels:
+        lines.append(f"  {'point':>{width}} {header}")
+    lines += [
+        against_paper(curves, a, label, width) for label in labels for a in curves.get(label, [])
+    ]
     for ctl in (*PAPER, "oracle"):
         if ctl in curves:
             pts = " ".join(f"c={p.value:g}:{p.web:.1f}/{p.db:.1f}/{p.slo:.2f}" for p in curves[ctl])
@@ -130,7 +158,7 @@ def report(curves: dict[str, list[Point]], workload: str) -> list[str]:
     return lines
 
 
-def plot(path: Path, curves: dict[str, list[Point]], workload: str) -> bool:
+def plot(path: Path, curves: dict[str, list[Point]], workload: str, labels: list[str] = ()) -> bool:
     plt = pyplot()
     if plt is None:
         return False
@@ -143,7 +171,8 @@ def plot(path: Path, curves: dict[str, list[Point]], workload: str) -> bool:
             ax.plot(
                 [getattr(p, tier) for p in pts],
                 [p.slo for p in pts],
-                marker="o",
+                marker="*" if ctl in labels else "o",
+                markersize=11 if ctl in labels else 6,
                 label=ctl,
                 **style,
             )
@@ -164,24 +193,36 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=5)
     ap.add_argument("--workloads", default="wl1,wl2")
     ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--point", action="append", default=[], metavar="NAME:KEY=VALUE,...")
     ap.add_argument("--out", type=Path)
     args = ap.parse_args()
     workloads = args.workloads.split(",")
+    seeds = range(1, args.seeds + 1)
     tasks = [
-        (wl, ctl, knob, value, seed)
+        Task(wl, ctl, ctl, {knob: value}, knob, value, seed)
         for wl in workloads
         for ctl, (knob, values) in KNOB.items()
         for value in values
-        for seed in range(1, args.seeds + 1)
+        for seed in seeds
     ]
+    extra = dict(map(parse_variant, args.point))
+    for name, overrides in extra.items():
+        if name in KNOB or "filter" not in overrides:
+            raise SystemExit(f"--point {name}: needs a new name and filter=CONTROLLER")
+        controller = overrides["filter"]
+        tasks += [
+            Task(wl, name, controller, overrides, "point", float("nan"), seed)
+            for wl in workloads
+            for seed in seeds
+        ]
     with ProcessPoolExecutor(max_workers=args.jobs) as pool:
         runs = list(pool.map(one_run, tasks, chunksize=4))
     for wl in workloads:
         curves = points(runs, wl)
-        print("\n".join(report(curves, wl)))
+        print("\n".join(report(curves, wl, list(extra))))
         if args.out:
             args.out.mkdir(parents=True, exist_ok=True)
-            plot(args.out / f"frontier-{wl}.png", curves, wl)
+            plot(args.out / f"frontier-{wl}.png", curves, wl, list(extra))
     if args.out:
         with open(args.out / "frontier.csv", "w", newline="") as fh:
             writer = csv.writer(fh)
