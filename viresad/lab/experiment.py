@@ -165,8 +165,7 @@ def run_controller(
         row["completed_requests"] = done
         row["saturated"] = float(
             any(
-                row[f"{n}_usage_pct"] >= SATURATED_SHARE * row[f"{n}_allocation_pct"]
-                for n in TIERS
+                row[f"{n}_usage_pct"] >= SATURATED_SHARE * row[f"{n}_allocation_pct"] for n in TIERS
             )
         )
         rows.append(row)
