@@ -404,7 +404,7 @@ def _with_guard(result: StepResult, guard: GuardStep | None) -> StepResult:
         result.c,
         result.saturated | guard.sure,
         guard.probing,
-        guard.guard.confirmed(guard.rows),
+        guard.own_ratio,
     )
 
 

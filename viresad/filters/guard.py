@@ -279,7 +279,7 @@ class Guard:
             self.probe_usage[rows] = np.where(in_flight, np.nan, probe_usage)
 
         # 1. pinned, on evidence only (the module's docstring)
-        ratio = self.confirmed(rows)
+        own = ratio = self.confirmed(rows)
         host = self.host_ratio()
         if np.isfinite(host):
             ratio = np.where(np.isfinite(ratio), ratio, host)
@@ -312,7 +312,7 @@ class Guard:
         sure = known & ((evidence & (np.isfinite(ratio) | at_cap)) | throttling | followed)
         # usage at the cap itself or throttling cut a back-off short; weaker evidence waits
         urgent = known & ((at_cap & ~counted) | throttling | followed)
-        return GuardStep(self, rows, known, pinned, followed, urgent, safe_cap, ratio, y, sure)
+        return GuardStep(self, rows, known, pinned, followed, urgent, safe_cap, ratio, own, y, sure)
 
 
 @dataclass(frozen=True)
@@ -327,6 +327,7 @@ class GuardStep:
     urgent: np.ndarray  # evidence that may probe during a back-off
     cap: np.ndarray  # the cap in force (1 where unknown)
     ratio: np.ndarray  # the domain's r, else the host's (NaN where neither is known)
+    own_ratio: np.ndarray  # the domain's confirmed r (NaN: none), as the metrics show it
     usage: np.ndarray
     sure: np.ndarray  # pinned beyond doubt (the saturated gauge)
 
