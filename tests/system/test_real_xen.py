@@ -30,6 +30,7 @@ from support.paths import REPO
 
 sys.path.insert(0, str(REPO))  # realxen/ is a top-level folder, not part of the package
 from realxen import host as rx
+from realxen.recorder import CAPS_EVERY_S
 
 pytestmark = pytest.mark.realxen
 
@@ -161,17 +162,38 @@ def mean_usage(rows: list[dict], name: str) -> float:
     return sum(vals) / len(vals)
 
 
+def basis_usage(rows: list[dict], name: str, cap: int, listed_t: float) -> float:
+    """The recorder's mean usage of `name` over the interval the daemon computed `cap` from,
+    `cap` being listed at `listed_t`. A cap is the prediction from the interval before its
+    write; the recorder lists caps every CAPS_EVERY_S, so the write came between the listing
+    before the first one that shows `cap` and that one; a slow Dom0's intervals take 6-8 s.
+    Compared with the usage after the write it misses by what the guest moves from one
+    interval to the next, 5-8 points under TCG (CI, 2026-12-25: mid at 65, written from
+    52 %, then using 45.6 % in the 10 s before the check)."""
+    listings: list[tuple[float, int]] = []
+    for r in rows:
+        if name in r.get("caps", {}) and (not listings or listings[-1][0] != r["caps_t"]):
+            listings.append((r["caps_t"], r["caps"][name]))
+    i = next(k for k, listing in enumerate(listings) if listing == (listed_t, cap))
+    while i > 0 and listings[i - 1][1] == cap:
+        i -= 1
+    first_t = listings[i][0]
+    before_t = listings[i - 1][0] if i else first_t - CAPS_EVERY_S
+    return mean_usage(window(rows, before_t - 2 * INTERVAL, first_t), name)
+
+
 def caps_of(rows: list[dict], name: str) -> list[int]:
     return [r["caps"][name] for r in rows if name in r.get("caps", {})]
 
 
-def held_cap(rows: list[dict], name: str) -> int:
-    """The lowest cap of `name` in rows spanning two intervals or more: the cap held. The
-    saturation guard probes a guest that reads most of its cap (here, pinned ones read ~0.8
-    of it) by raising its cap for one interval, and on this host that is most guests."""
-    caps = caps_of(rows, name)
-    assert caps, f"no caps for {name} in the window"
-    return min(caps)
+def held_cap(rows: list[dict], name: str) -> tuple[int, float]:
+    """The lowest cap of `name` in rows spanning two intervals or more, the cap held, and
+    the time of the first listing that shows it there. The saturation guard probes a guest
+    that reads most of its cap (here, pinned ones read ~0.8 of it) by raising its cap for
+    one interval, and on this host that is most guests."""
+    seen = [(r["caps"][name], r["caps_t"]) for r in rows if name in r.get("caps", {})]
+    assert seen, f"no caps for {name} in the window"
+    return min(seen)
 
 
 def run_scenario(h: rx.Host) -> dict:
@@ -261,8 +283,10 @@ def test_steady_guests_converge_to_usage_over_c(scenario):
     t0, t1 = scenario["snap_a_t"] - 2 * INTERVAL, scenario["snap_a_t"]
     rows = window(scenario["rows"], t0, t1)
     for name in ("steady", "mid"):
-        u, cap = mean_usage(rows, name), held_cap(rows, name)
-        assert_cap_serves(cap, u, divisors(scenario, name, t0, t1), (name, caps_of(rows, name)))
+        cap, listed_t = held_cap(rows, name)
+        usage = basis_usage(scenario["rows"], name, cap, listed_t)
+        ds = divisors(scenario, name, t0, t1)
+        assert_cap_serves(cap, usage, ds, (name, caps_of(rows, name)))
 
 
 def test_step_up_raises_cap_within_a_few_intervals(scenario):
@@ -280,7 +304,7 @@ def test_step_up_raises_cap_within_a_few_intervals(scenario):
     # full, and the step from duty 15 to 60 gave late only +9-11 points of usage (2026-12-24).
     assert u_after >= u_before + 5, f"late's usage did not rise ({u_before:.1f} -> {u_after:.1f})"
     # the cap held (probes aside: held_cap) rose with the usage, and ends at its usage / c
-    cap = held_cap(tail, "late")
+    cap, listed_t = held_cap(tail, "late")
     rise = cap - statistics.median(before)
     assert rise >= 0.5 * (u_after - u_before) / C, (
         u_before,
@@ -289,7 +313,8 @@ def test_step_up_raises_cap_within_a_few_intervals(scenario):
         caps_of(tail, "late"),
     )
     ds = divisors(scenario, "late", end - 2 * INTERVAL, end)
-    assert_cap_serves(cap, u_after, ds, caps_of(tail, "late"))
+    usage = basis_usage(rows, "late", cap, listed_t)
+    assert_cap_serves(cap, usage, ds, caps_of(tail, "late"))
 
 
 def test_domain0_and_excluded_guest_keep_the_caps_they_had(scenario):
@@ -325,9 +350,10 @@ def test_guest_created_mid_run_is_controlled(scenario):
     assert caps and caps[-1] > 0, caps
     # the last 20 s: two of the daemon's intervals on a slow Dom0 (held_cap)
     tail = window(rows, end - 4 * INTERVAL, end)
-    u, cap = mean_usage(tail, "late"), held_cap(tail, "late")
+    cap, listed_t = held_cap(tail, "late")
+    usage = basis_usage(scenario["rows"], "late", cap, listed_t)
     ds = divisors(scenario, "late", end - 4 * INTERVAL, end)
-    assert_cap_serves(cap, u, ds, caps_of(tail, "late"))
+    assert_cap_serves(cap, usage, ds, caps_of(tail, "late"))
 
 
 def test_destroyed_guest_is_dropped(scenario):
