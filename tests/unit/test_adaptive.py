@@ -1,6 +1,6 @@
 """viresad's adaptive controller (adaptive.py): saturation, censoring, headroom, move limits."""
 
-from dataclasses import replace
+from dataclasses import fields, replace
 
 import numpy as np
 import pytest
@@ -9,6 +9,7 @@ from support.scripted import ScriptedBackend, interval
 from viresad.backends.base import Throttling
 from viresad.clock import ManualClock
 from viresad.config import Config
+from viresad.declare import declaration
 from viresad.filters import adaptive as ad
 from viresad.filters.bank import SisoBank
 from viresad.loop import ControlLoop
@@ -197,6 +198,12 @@ def test_the_first_caps_fall_to_the_paper_allocation_at_once():
         assert r.allocation[0] == pytest.approx(p.allocation[0]), k  # not 100 -> 50 -> 25
         cap, paper_cap = r.allocation[0], p.allocation[0]
     assert cap == ADAPTIVE.a_min
+
+
+def test_max_drop_help_states_the_errors_the_slow_fall_waits_for():
+    """params.py cannot import adaptive (a cycle): its help repeats MIN_ERRORS, checked here."""
+    (max_drop,) = (f for f in fields(FilterParams) if f.name == "max_drop")
+    assert f"once {ad.MIN_ERRORS} errors exist" in declaration(max_drop)["help"]
 
 
 def test_paper_filters_are_unchanged_by_the_adaptive_inputs():
