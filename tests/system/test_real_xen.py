@@ -53,6 +53,8 @@ LATE_DUTY_PCT = 60  # `late`'s demand after its step
 # only ~6 % an interval; and on a slow Dom0 the daemon's intervals stretch. The scenario
 # ends this many intervals after the step.
 STEP_INTERVALS = 12
+# On the slow emulated Dom0 the daemon's intervals take 6-8 s, not INTERVAL
+DAEMON_INTERVAL_S = 1.5 * INTERVAL
 
 
 # VIRESAD_REALXEN_GUARD=probe|off runs the suite with that saturation guard for every guest
@@ -166,9 +168,9 @@ def basis_usage(rows: list[dict], name: str, cap: int, listed_t: float) -> float
     """The recorder's mean usage of `name` over the interval the daemon computed `cap` from,
     `cap` being listed at `listed_t`. A cap is the prediction from the interval before its
     write; the recorder lists caps every CAPS_EVERY_S, so the write came between the listing
-    before the first one that shows `cap` and that one; a slow Dom0's intervals take 6-8 s.
-    Compared with the usage after the write it misses by what the guest moves from one
-    interval to the next, 5-8 points under TCG (CI, 2026-12-25: mid at 65, written from
+    before the first one that shows `cap` and that one, after an interval of up to
+    DAEMON_INTERVAL_S. The usage after the write would miss by what the guest moves from
+    one interval to the next, 5-8 points under TCG (CI, 2026-12-25: mid at 65, written from
     52 %, then using 45.6 % in the 10 s before the check)."""
     listings: list[tuple[float, int]] = []
     for r in rows:
@@ -179,7 +181,7 @@ def basis_usage(rows: list[dict], name: str, cap: int, listed_t: float) -> float
         i -= 1
     first_t = listings[i][0]
     before_t = listings[i - 1][0] if i else first_t - CAPS_EVERY_S
-    return mean_usage(window(rows, before_t - 2 * INTERVAL, first_t), name)
+    return mean_usage(window(rows, before_t - DAEMON_INTERVAL_S, first_t), name)
 
 
 def caps_of(rows: list[dict], name: str) -> list[int]:
