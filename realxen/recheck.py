@@ -58,6 +58,21 @@ def moved(scenario: dict, points: int, name: str) -> dict:
     return scenario
 
 
+def convergence_distances(suite, scenario: dict) -> list[float]:
+    """How far the convergence check finds each steady guest's held cap from usage / d, in
+    points of usage (it allows TOL): the check's margin, run by run."""
+    t1 = scenario["snap_a_t"]
+    t0 = t1 - 2 * suite.INTERVAL
+    rows = suite.window(scenario["rows"], t0, t1)
+    out = []
+    for name in ("steady", "mid"):
+        cap, listed_t = suite.held_cap(rows, name)
+        usage = suite.basis_usage(scenario["rows"], name, cap, listed_t)
+        ds = suite.divisors(scenario, name, t0, t1)
+        out.append(min(abs(cap * d - suite.expected_cap(usage, d) * d) for d in ds))
+    return out
+
+
 def passes(check, scenario: dict) -> bool:
     try:
         check(scenario)
@@ -79,6 +94,7 @@ def main(argv: list[str] | None = None) -> int:
         suite.test_guest_created_mid_run_is_controlled: ("late",),
     }
     recorded = failed = 0
+    distances: list[float] = []
     caught: dict[tuple[str, int], list[int]] = {}
     for run in args.runs:
         scenario = scenario_of(run)
@@ -87,6 +103,7 @@ def main(argv: list[str] | None = None) -> int:
         checks = list(full) if "late_step_t" in scenario else list(full)[:1]
         verdicts = {c.__name__: passes(c, scenario) for c in checks}
         recorded += 1
+        distances += convergence_distances(suite, scenario)
         failed += not all(verdicts.values())
         print(run.name, " ".join(f"{n}={'pass' if ok else 'FAIL'}" for n, ok in verdicts.items()))
         for check in checks:
@@ -96,6 +113,14 @@ def main(argv: list[str] | None = None) -> int:
                     tally[0] += not passes(check, moved(scenario, points, name))
                     tally[1] += 1
     print(f"\n{recorded} runs, {failed} failing as recorded")
+    if distances:
+        distances.sort()
+        at = {q: distances[min(len(distances) - 1, int(q * len(distances)))] for q in (0.5, 0.9)}
+        print(
+            f"convergence check, held cap's distance to usage / d over {len(distances)} "
+            f"guest-runs: median {at[0.5]:.1f}, 90 % {at[0.9]:.1f}, max {distances[-1]:.1f} "
+            f"points (tolerance {suite.TOL:g})"
+        )
     for (name, points), (n_caught, n) in sorted(caught.items()):
         print(f"{name} caps {points:+d}: caught {n_caught} of {n}")
     return 1 if failed else 0
