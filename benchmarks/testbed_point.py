@@ -7,21 +7,21 @@
 A point beside the campaign's rows (docs/testbed/campaign/report.md): the campaign runs
 each controller with the paper's parameters (reproduction.paper_params: the guard off,
 the printed equations); this runs one with other values, the same way and at the same scale,
-and prints each seed's web and db allocation, SLO obedience (request-weighted) and mRT,
-then their mean. The setting is NAME:KEY=VAL,... as sweep_adaptive.py's --variant. The
+and prints the paper's table (results.format_table) with a row per seed, then their mean
+± std. The setting is NAME:KEY=VAL,... as sweep_adaptive.py's --variant. The
 machine must be quiet, as for the campaign (~4.3 min a run).
 """
 
 from __future__ import annotations
 
 import argparse
-import statistics
 from dataclasses import replace
 from pathlib import Path
 
 from sweep_adaptive import parse_variant
 
 from viresad.lab.reproduction import paper_params
+from viresad.lab.results import format_table
 from viresad.lab.testbed import calibration
 from viresad.lab.testbed.run import run_testbed
 
@@ -45,31 +45,17 @@ def main(argv: list[str] | None = None) -> int:
         f"{name}: {controller} {overrides}, {args.workload}, seeds {seeds}, "
         f"calibration {cal.folder} (knee {cal.knee_clients:.0f}, scale {cal.scale:.3f})"
     )
-    print("seed  web alloc %  db alloc %  web use %  db use %  mRT s  SLO obedience")
-    rows = []
+    summaries = []
     for seed in seeds:
-        s = run_testbed(
+        res = run_testbed(
             controller, args.workload, seed, params, duration_s=args.duration_s, scale=cal.scale
-        ).summary
-        assert s is not None
-        rows.append(s)
-        print(
-            f"{seed:>4}  {s.allocation_pct['web']:>11.1f}  {s.allocation_pct['db']:>10.1f}"
-            f"  {s.usage_pct['web']:>9.1f}  {s.usage_pct['db']:>8.1f}  {s.mean_mrt_s:>5.3f}"
-            f"  {s.slo_obedience:>13.2f}",
-            flush=True,
         )
-
-    def mean(get) -> str:
-        vals = [get(s) for s in rows]
-        spread = statistics.stdev(vals) if len(vals) > 1 else 0.0
-        return f"{statistics.mean(vals):.2f} ± {spread:.2f}"
-
-    print(
-        f"mean  web alloc {mean(lambda s: s.allocation_pct['web'])}, db alloc "
-        f"{mean(lambda s: s.allocation_pct['db'])}, mRT {mean(lambda s: s.mean_mrt_s)} s, "
-        f"SLO obedience {mean(lambda s: s.slo_obedience)}"
-    )
+        assert res.summary is not None
+        summaries.append(res.summary)
+        print(f"seed {seed} done: SLO obedience {res.summary.slo_obedience:.2f}", flush=True)
+    # one row per seed, then the mean ± std over the seeds (as the campaign's tables)
+    rows = {f"{name} seed {seed}": [r] for seed, r in zip(seeds, summaries, strict=True)}
+    print(format_table(args.workload, {**rows, name: summaries}, backend="cgroup"))
     return 0
 
 
