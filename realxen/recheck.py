@@ -58,21 +58,6 @@ def moved(scenario: dict, points: int, name: str) -> dict:
     return scenario
 
 
-def convergence_distances(suite, scenario: dict) -> list[float]:
-    """How far the convergence check finds each steady guest's held cap from usage / d, in
-    points of usage (it allows TOL): the check's margin, run by run."""
-    t1 = scenario["snap_a_t"]
-    t0 = t1 - 2 * suite.INTERVAL
-    rows = suite.window(scenario["rows"], t0, t1)
-    out = []
-    for name in ("steady", "mid"):
-        cap, listed_t = suite.held_cap(rows, name)
-        usage = suite.basis_usage(scenario["rows"], name, cap, listed_t)
-        ds = suite.divisors(scenario, name, t0, t1)
-        out.append(min(abs(cap * d - suite.expected_cap(usage, d) * d) for d in ds))
-    return out
-
-
 def passes(check, scenario: dict) -> bool:
     try:
         check(scenario)
@@ -103,7 +88,8 @@ def main(argv: list[str] | None = None) -> int:
         checks = list(full) if "late_step_t" in scenario else list(full)[:1]
         verdicts = {c.__name__: passes(c, scenario) for c in checks}
         recorded += 1
-        distances += convergence_distances(suite, scenario)
+        converged = suite.converged_caps(scenario)
+        distances += [suite.cap_distance(cap, u, ds) for _, cap, u, ds, _ in converged]
         failed += not all(verdicts.values())
         print(run.name, " ".join(f"{n}={'pass' if ok else 'FAIL'}" for n, ok in verdicts.items()))
         for check in checks:

@@ -105,10 +105,14 @@ def divisors(scenario: dict, name: str, t0: float, t1: float) -> set[float]:
     return {C if r is None else min(C, max(r - 2 * GUARD_MARGIN, 0.05)) for r in seen} or {C}
 
 
+def cap_distance(cap: int, usage: float, ds: set[float]) -> float:
+    """How far cap is from usage / d, in points of usage, for the nearest of the divisors."""
+    return min(abs(cap * d - expected_cap(usage, d) * d) for d in ds)
+
+
 def assert_cap_serves(cap: int, usage: float, ds: set[float], detail: object) -> None:
     """cap is usage / d within TOL points of usage, for one of the divisors `ds`."""
-    off = {d: abs(cap * d - expected_cap(usage, d) * d) for d in sorted(ds)}
-    assert min(off.values()) <= TOL, (cap, usage, off, detail)
+    assert cap_distance(cap, usage, ds) <= TOL, (cap, usage, sorted(ds), detail)
 
 
 def wait_for_metrics(h: rx.Host, names: set[str], timeout: float = 420) -> dict[str, float]:
@@ -281,14 +285,22 @@ def scenario(request):
     return res
 
 
-def test_steady_guests_converge_to_usage_over_c(scenario):
+def converged_caps(scenario: dict) -> list[tuple[str, int, float, set[float], list[int]]]:
+    """Per steady guest at the first snapshot: (name, cap held, the usage it came from,
+    the divisors the daemon may have used, the window's caps)."""
     t0, t1 = scenario["snap_a_t"] - 2 * INTERVAL, scenario["snap_a_t"]
     rows = window(scenario["rows"], t0, t1)
+    out = []
     for name in ("steady", "mid"):
         cap, listed_t = held_cap(rows, name)
         usage = basis_usage(scenario["rows"], name, cap, listed_t)
-        ds = divisors(scenario, name, t0, t1)
-        assert_cap_serves(cap, usage, ds, (name, caps_of(rows, name)))
+        out.append((name, cap, usage, divisors(scenario, name, t0, t1), caps_of(rows, name)))
+    return out
+
+
+def test_steady_guests_converge_to_usage_over_c(scenario):
+    for name, cap, usage, ds, caps in converged_caps(scenario):
+        assert_cap_serves(cap, usage, ds, (name, caps))
 
 
 def test_step_up_raises_cap_within_a_few_intervals(scenario):
