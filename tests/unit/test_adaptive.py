@@ -100,6 +100,44 @@ def test_saturated_domain_is_not_believed_and_grows_fast():
     assert a.allocation[0] >= 1.5 * 40.0
 
 
+@pytest.mark.parametrize("alpha", [-2.0, 0.0, 1.0, 2.0])
+def test_censored_moments_are_those_of_x_given_the_bound(alpha):
+    """Step 2's Tobit moments against sampling: x ~ N(m, P), z = x + N(0, V), kept z >= b."""
+    m, p_prior, v = 40.0, 9.0, 4.0
+    bound = m + alpha * np.sqrt(p_prior + v)
+    rng = np.random.default_rng(5)
+    x = rng.normal(m, np.sqrt(p_prior), size=2_000_000)
+    kept = x[x + rng.normal(0.0, np.sqrt(v), size=x.size) >= bound]
+    mean, var = ad.censored_moments(
+        np.array([m]), np.array([p_prior]), np.array([v]), np.array([bound])
+    )
+    assert mean[0] == pytest.approx(kept.mean(), abs=0.02)
+    assert var[0] == pytest.approx(kept.var(), rel=0.02)
+
+
+def test_inverse_mills_ratio_is_exact_at_zero_and_continuous_into_its_series():
+    assert ad.inverse_mills(np.array([0.0]))[0] == pytest.approx(np.sqrt(2 / np.pi), rel=1e-12)
+    edge = ad.MILLS_ASYMPTOTIC
+    below, above = ad.inverse_mills(np.array([edge - 1e-9, edge + 1e-9]))
+    assert above == pytest.approx(below, rel=1e-9)
+    far = ad.inverse_mills(np.array([-40.0, 1e3]))
+    assert far[0] == pytest.approx(0.0, abs=1e-300) and far[1] == pytest.approx(1e3, rel=1e-6)
+
+
+def test_a_pin_at_the_estimate_raises_it_above_the_usage():
+    """The Tobit update: demand at a cap that sits at the estimate is probably above it (the
+    update skipped, as before 2026-12-25, kept the estimate at the usage)."""
+    bank, slot = one(ADAPTIVE)
+    for _ in range(10):
+        before = bank.step(slot, np.array([50.0]), np.array([np.nan]))
+    p_prior = bank.p_prior[slot][0]  # about 0.2 %^2 after a flat usage
+    r = bank.step(slot, np.array([50.0]), np.array([50.0]))  # pinned at a cap of 50
+    assert r.saturated[0]
+    assert before.prediction[0] == pytest.approx(50.0, abs=0.01)
+    assert r.prediction[0] > max(50.0, before.prediction[0]) + 0.05  # 0.8 P / sqrt(P + V)
+    assert bank.p_post[slot][0] < p_prior  # it learnt something: demand >= 50
+
+
 def test_throttling_counts_as_saturation_below_the_cap():
     bank, slot = one(ADAPTIVE)
     r = bank.step(slot, np.array([30.0]), np.array([50.0]), np.array([0.0]))

@@ -8,8 +8,18 @@ interval k, per domain (aligned arrays, percent of one pCPU):
 1. saturation   s(k) = y(k) >= (1 - saturation_margin) cap(k) where a cap was in force, or,
                 where the backend counts CFS throttling, throttled(k) >= throttle_threshold
                 (without a cap, as in the replay of an uncapped trace, y(k) is the demand).
-2. censoring    when s(k), y(k) is only a lower bound on demand: bank.py skips the filter's
-                update, x(k|k) = max(x(k|k-1), y(k)) and P(k|k) = P(k|k-1) (nothing learnt).
+2. censoring    when s(k), y(k) is only a lower bound on demand: the measurement z = x + noise
+                is known only as z >= y(k), and the update is the Tobit one (the moments of
+                x given z >= y(k), x ~ N(x(k|k-1), P(k|k-1)), noise ~ N(0, V(k))):
+                  S = P(k|k-1) + V(k),  alpha = (y(k) - x(k|k-1)) / sqrt(S),
+                  lambda = phi(alpha) / (1 - Phi(alpha))   (the inverse Mills ratio),
+                  x(k|k) = x(k|k-1) + P(k|k-1) lambda / sqrt(S),
+                  P(k|k) = P(k|k-1) - P(k|k-1)^2 lambda (lambda - alpha) / S,
+                so a pin near the estimate raises it (by 0.8 P / sqrt(S) at alpha = 0), one
+                far below teaches nothing (lambda -> 0), and one far above moves it about as
+                an update to y(k) would (Allik et al. 2016, the Tobit Kalman filter, one
+                censored measurement). The noise history (step 3, eq. (variance)) is fed
+                max(x(k|k-1), y(k)), a bound on demand.
 3. noise V      with estimate_v, V(k) = max(v, (1.4826 MAD(k))^2 / 2), MAD(k) the median
                 absolute deviation of the differences z = y(k) - y(k-1), tracked online: the
                 spread of y about a slowly moving level. With eta = 2 / v_window,
@@ -51,6 +61,10 @@ import numpy as np
 from viresad.filters.history import History
 from viresad.params import FilterParams
 
+# step 2's arrays: the filter's update (x(k|k), P(k|k), K(k)) and the prior (x(k|k-1), P(k|k-1))
+Update = tuple[np.ndarray, np.ndarray, np.ndarray]
+Prior = tuple[np.ndarray, np.ndarray]
+
 MIN_ERRORS = 5  # errors before the quantile replaces the configured c
 MIN_SPREAD_PCT = 1.0  # the debt's unit: an IQR of at least 1 % (integer-percent traces)
 # The debt's range, in exceedances: a domain below its target (at a_min, idle) saves at most
@@ -61,6 +75,7 @@ MAD_TO_SIGMA = 1.4826  # MAD of a normal distribution x this = its standard devi
 SPREAD_RATE = 2.0  # step 3: eta = SPREAD_RATE / v_window, a factor e^2 per v_window
 MIN_MAD_PCT = 0.01  # step 3: a tracked MAD never falls below this, so it can grow again
 HINF_V_SHARE = 0.9  # an estimated V stays below 0.9 / theta: H-infinity needs theta V < 1
+MILLS_ASYMPTOTIC = 30.0  # step 2: beyond this alpha the inverse Mills ratio by its series
 
 
 def saturated(
@@ -181,6 +196,35 @@ def shape_allocation(
     return np.minimum(np.maximum(alloc, a_min), a_max)
 
 
+def inverse_mills(alpha: np.ndarray) -> np.ndarray:
+    """Step 2's lambda = phi(alpha) / (1 - Phi(alpha)) of a standard normal; past MILLS_ASYMPTOTIC
+    both underflow, and the series alpha + 1 / alpha - 2 / alpha^3 + 10 / alpha^5 is within
+    1e-10 of it."""
+    alpha = np.asarray(alpha, dtype=float)
+    far = alpha > MILLS_ASYMPTOTIC
+    near = np.where(far, 0.0, alpha)
+    tail = 0.5 * _erfc(near / math.sqrt(2.0))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        exact = np.exp(-0.5 * near * near) / math.sqrt(2.0 * math.pi) / tail
+        series = alpha + 1.0 / alpha - 2.0 / alpha**3 + 10.0 / alpha**5
+    return np.where(far, series, exact)
+
+
+_erfc = np.vectorize(math.erfc, otypes=[float])
+
+
+def censored_moments(
+    x_prior: np.ndarray, p_prior: np.ndarray, v: np.ndarray, bound: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Step 2: the mean and variance of x given z = x + noise >= bound (Tobit)."""
+    s = np.sqrt(p_prior + v)
+    alpha = (bound - x_prior) / s
+    lam = inverse_mills(alpha)
+    mean = x_prior + p_prior * lam / s
+    var = p_prior - p_prior**2 * lam * (lam - alpha) / s**2
+    return mean, var
+
+
 def v_ceiling(params: FilterParams) -> float:
     """Step 3's upper bound on an estimated V: H-infinity needs theta V < 1, eq. (condition)."""
     if params.predicting == "hinf" and params.theta > 0:
@@ -198,10 +242,8 @@ class Inactive:
     def noise_variance(self, v: np.ndarray, z: np.ndarray, fresh: np.ndarray) -> np.ndarray:
         return v
 
-    def censored(
-        self, x: np.ndarray, p_post: np.ndarray, gain: np.ndarray, p_prior: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        return x, p_post, gain
+    def censored(self, update: Update, prior: Prior, y: np.ndarray, v: np.ndarray) -> Update:
+        return update
 
     def headroom(
         self, c: np.ndarray, x_prior: np.ndarray, y: np.ndarray, prediction: np.ndarray
@@ -294,17 +336,18 @@ class Steps:
         self.z_mad[self.rows] = mad
         return np.where(estimating, noise_from_deviation(mad, v, self.v_max), v)
 
-    def censored(
-        self, x: np.ndarray, p_post: np.ndarray, gain: np.ndarray, p_prior: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Step 2 after the update: a censored measurement teaches nothing, x(k|k) = the bound
-        and P(k|k) = P(k|k-1)."""
+    def censored(self, update: Update, prior: Prior, y: np.ndarray, v: np.ndarray) -> Update:
+        """Step 2 in place of the filter's update (x(k|k), P(k|k), K(k)) where saturated: the
+        Tobit update of the prior (x(k|k-1), P(k|k-1)) on the bound z >= y(k); K(k) is
+        reported as 0 (no gain on a measurement was applied)."""
         sat = self.saturated
-        return (
-            np.where(sat, self.y_seen, x),
-            np.where(sat, p_prior, p_post),
-            np.where(sat, 0.0, gain),
-        )
+        if not sat.any():
+            return update
+        (x, p_post, gain), (x_prior, p_prior) = update, prior
+        rows = np.flatnonzero(sat)
+        mean, var = x.copy(), p_post.copy()
+        mean[rows], var[rows] = censored_moments(x_prior[rows], p_prior[rows], v[rows], y[rows])
+        return mean, var, np.where(sat, 0.0, gain)
 
     def headroom(
         self, c: np.ndarray, x_prior: np.ndarray, y: np.ndarray, prediction: np.ndarray

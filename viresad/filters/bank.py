@@ -297,7 +297,7 @@ class SisoBank:
         w = siso_w(z_hist, count, window, p["w0"], self.fixed_w[s])
         v = adapt.noise_variance(p["v"], z_hist[:, 0], fresh)  # adaptive.py step 3
 
-        # 2. update (a censored measurement teaches nothing), then the model's range of x
+        # 2. update (a censored measurement: adaptive.py's Tobit update), then x's range
         x, p_post, gain = siso_update(
             self.filter_index[s],
             x_prior,
@@ -309,7 +309,7 @@ class SisoBank:
             p["sigma"],
             self.equations_index[s],
         )
-        x, p_post, gain = adapt.censored(x, p_post, gain, p_prior)
+        x, p_post, gain = adapt.censored((x, p_post, gain), (x_prior, p_prior), y, v)
         if guard is not None:  # guard.py step 4: a pinned domain's demand >= its usage
             x = guard.bound(x, y)
         x = np.where(self.clamp[s], np.clip(x, 0.0, p["a_max"]), x)

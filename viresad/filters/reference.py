@@ -20,6 +20,7 @@ from viresad.filters.adaptive import (
     MIN_ERRORS,
     MIN_SPREAD_PCT,
     SPREAD_RATE,
+    censored_moments,
     mad_floor,
 )
 from viresad.params import ADAPTIVE, FilterParams
@@ -102,8 +103,9 @@ class ScalarFilter:
         # 2. update
         kind = p.predicting
         code = p.equations == "code"
-        if sat:  # censored: nothing learnt
-            k, big_p = 0.0, pp
+        if sat:  # censored: adaptive.py step 2's Tobit update on demand >= y_demand
+            k = 0.0
+            x_tobit, big_p = (float(m) for m in censored_moments(self.x_prior, pp, v, y_demand))
         elif kind == "kalman":
             k = pp / (pp + v)
             big_p = (1 - k) * pp
@@ -121,7 +123,7 @@ class ScalarFilter:
         else:  # last
             k = 1.0
             big_p = self.P
-        x = y if sat else self.x_prior + k * (y - self.x_prior)
+        x = x_tobit if sat else self.x_prior + k * (y - self.x_prior)
         if p.clamp_state:
             x = min(max(x, 0.0), p.a_max)
         # headroom (adaptive steps 4-5), from the error of the prediction made for this interval
