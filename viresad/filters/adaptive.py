@@ -196,6 +196,9 @@ def shape_allocation(
     return np.minimum(np.maximum(alloc, a_min), a_max)
 
 
+_erfc = np.vectorize(math.erfc, otypes=[float])  # numpy has no erfc; only saturated rows
+
+
 def inverse_mills(alpha: np.ndarray) -> np.ndarray:
     """Step 2's lambda = phi(alpha) / (1 - Phi(alpha)) of a standard normal; past MILLS_ASYMPTOTIC
     both underflow, and the series alpha + 1 / alpha - 2 / alpha^3 + 10 / alpha^5 is within
@@ -210,19 +213,15 @@ def inverse_mills(alpha: np.ndarray) -> np.ndarray:
     return np.where(far, series, exact)
 
 
-_erfc = np.vectorize(math.erfc, otypes=[float])
-
-
 def censored_moments(
     x_prior: np.ndarray, p_prior: np.ndarray, v: np.ndarray, bound: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
     """Step 2: the mean and variance of x given z = x + noise >= bound (Tobit)."""
-    s = np.sqrt(p_prior + v)
+    s2 = p_prior + v  # S, the measurement's variance
+    s = np.sqrt(s2)
     alpha = (bound - x_prior) / s
     lam = inverse_mills(alpha)
-    mean = x_prior + p_prior * lam / s
-    var = p_prior - p_prior**2 * lam * (lam - alpha) / s**2
-    return mean, var
+    return x_prior + p_prior * lam / s, p_prior - p_prior**2 * lam * (lam - alpha) / s2
 
 
 def v_ceiling(params: FilterParams) -> float:
